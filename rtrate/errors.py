@@ -1,0 +1,52 @@
+"""The rtrate exception tree.
+
+    RtrateError
+    ├── ConfigError        a config key has a wrong type, range or unit (names the key path)
+    ├── DbcError           the DBC lacks a message or signal the config names, or its layout is unusable
+    ├── LogFormatError     a log line cannot be parsed (names the file and line number)
+    ├── ScenarioError      a simulator scenario or override is invalid (names the key)
+    ├── CalibrationError   a calibration fit is impossible or ill-conditioned
+    └── BusError           the CAN bus cannot be opened or used (wraps the OS / python-can error)
+
+Third-party errors are wrapped with ``raise ... from err``; every message says what was
+wrong, where, and what was expected.
+"""
+
+from __future__ import annotations
+
+
+class RtrateError(Exception):
+    """Root of every error rtrate raises on purpose."""
+
+
+class ConfigError(RtrateError):
+    """Invalid configuration; ``key_path`` is the dotted path of the offending key."""
+
+    def __init__(self, key_path: str, message: str) -> None:
+        super().__init__(f"{key_path}: {message}" if key_path else message)
+        self.key_path = key_path
+
+
+class DbcError(RtrateError):
+    """The DBC file does not provide what the configuration needs."""
+
+
+class LogFormatError(RtrateError):
+    """A log line could not be parsed; ``line_number`` is 1-based."""
+
+    def __init__(self, source: str, line_number: int, message: str) -> None:
+        super().__init__(f"{source}:{line_number}: {message}")
+        self.source = source
+        self.line_number = line_number
+
+
+class ScenarioError(RtrateError):
+    """Invalid simulator scenario or override."""
+
+
+class CalibrationError(RtrateError):
+    """A calibration fit cannot be made or is ill-conditioned."""
+
+
+class BusError(RtrateError):
+    """The CAN bus could not be opened or used."""
