@@ -1,0 +1,88 @@
+"""Validated values that flow between the pipeline's steps (SI units, sample timestamps)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum, IntEnum
+
+
+class Quantity(Enum):
+    """Which physical input a sensor frame carries."""
+
+    P_I = "p_i"  # container absolute pressure
+    P_D = "p_d"  # differential pressure p_b - p_i
+    THETA_I = "theta_i"  # container gas temperature
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One decoded, validated sensor value: ``value`` in Pa (pressures) or K (temperature)."""
+
+    quantity: Quantity
+    timestamp_s: float
+    value: float
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """A PD sample paired with the nearest PI sample (never further apart than max_skew).
+
+    ``timestamp_s`` is the PD sample's; ``theta_sensor_k`` is the latest fresh container
+    temperature reading, or None when none is configured or it is stale.
+    """
+
+    timestamp_s: float
+    p_i_pa: float
+    p_d_pa: float
+    theta_sensor_k: float | None = None
+
+
+class Health(IntEnum):
+    """Estimator health, mapped onto RATE_Status by the pipeline."""
+
+    OK = 0  # → VALID
+    DEGRADED = 1  # → DEGRADED (correction unavailable, laminar limit exceeded, diverging)
+    INITIALISING = 3  # → INITIALISING
+
+
+class RateStatus(IntEnum):
+    """RATE_Status values of the CAN matrix."""
+
+    VALID = 0
+    DEGRADED = 1
+    INVALID_INPUT = 2
+    INITIALISING = 3
+    NOT_AVAILABLE = 15
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate:
+    """What an estimator makes of one measurement.
+
+    ``rate_pa_s`` is what RATE_DpDt carries (dp_b/dt or dp_i/dt by configuration);
+    ``pressure_pa`` is p_b = p_i + p_d (offset-corrected where the estimator does that).
+    ``health_bits`` uses the DIAG_Health bit layout of dbc/rtrate.dbc.
+    """
+
+    timestamp_s: float
+    rate_pa_s: float
+    pressure_pa: float
+    temperature_k: float
+    health: Health
+    reynolds: float
+    time_constant_s: float
+    health_bits: int = 0
+    pd_offset_pa: float = 0.0
+    heat_transfer_w_k: float = 0.0
+    temp_innovation_k: float = 0.0
+
+
+# DIAG_Health bits (dbc/rtrate.dbc)
+HEALTH_CORRECTION_UNAVAILABLE = 1 << 0
+HEALTH_FILTER_RESET = 1 << 1
+HEALTH_LAMINAR_LIMIT = 1 << 2
+HEALTH_INPUTS_STALE = 1 << 3
+HEALTH_OFFSET_AT_BOUND = 1 << 4
+HEALTH_TEMP_SENSOR_USED = 1 << 5
+HEALTH_BUS_REOPENED = 1 << 6
+HEALTH_TX_DROPS = 1 << 7
