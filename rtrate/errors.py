@@ -25,6 +25,7 @@ class ConfigError(RtrateError):
     def __init__(self, key_path: str, message: str) -> None:
         super().__init__(f"{key_path}: {message}" if key_path else message)
         self.key_path = key_path
+        self.detail = message
 
 
 class DbcError(RtrateError):

@@ -1,0 +1,66 @@
+# rtrate configuration (version 1). SI units in key names; relative paths resolve
+# against this file's directory. Unknown keys are rejected.
+version: 1
+log_level: info
+
+device:                       # the paper's final design (Hu et al. 2022, section 2.2)
+  container_volume_m3: 4.0e-5 # isothermal container, cylinder Ø50 × 20 mm
+  tube_channels: 54           # parallel capillaries in the laminar flow resistance tube
+  tube_radius_m: 0.4e-3
+  tube_length_m: 0.100
+  heat_transfer_w_k: 1.12     # h_i·S_i = 10 W/(m²·K) × 0.112 m² (copper wire 300 kg/m³)
+  pi_max_pa: 8.0e5            # top of the container pressure range (absolute)
+  pd_full_scale_pa: 5000.0    # differential sensor range ±5 kPa
+  max_rate_pa_s: 2.0e6        # design maximum rate: 2000 kPa/s (supply 0.6 MPa, C = 2.2 dm³/(s·bar))
+  max_time_constant_s: 0.05   # brake response up to 20 Hz
+  max_reynolds: 2000.0        # laminar limit of the capillaries
+
+gas:                          # dry air
+  gas_constant_j_kg_k: 287.0
+  cv_j_kg_k: 718.0
+  sutherland_mu0_pa_s: 1.716e-5
+  sutherland_t0_k: 273.15
+  sutherland_c_k: 110.4
+
+ambient:
+  pressure_pa: 101325.0
+  temperature_k: 293.0
+  density_kg_m3: null         # derived from pressure and temperature; set only on purpose
+
+can:
+  interface: socketcan
+  channel: can0
+  bitrate: null               # SocketCAN: the bitrate is the interface's (systemd-networkd)
+  dbc: ../dbc/rtrate.dbc
+  inputs:
+    p_i: {message: PI_SENSOR, signal: PI_Pressure, counter_signal: PI_Counter, crc_signal: PI_CRC, e2e: true, data_id: 0xFF50}
+    p_d: {message: PD_SENSOR, signal: PD_Pressure, counter_signal: PD_Counter, crc_signal: PD_CRC, e2e: true, data_id: 0xFF51}
+    theta_i: {enabled: false, message: TI_SENSOR, signal: TI_Temperature, counter_signal: TI_Counter, crc_signal: TI_CRC, e2e: true, data_id: 0xFF52}
+  outputs:
+    brake_rate: {message: BRAKE_RATE, e2e: true, data_id: 0xFF60}
+    diag: {message: RTRATE_DIAG, e2e: true, data_id: 0xFF61}
+
+timing:
+  max_skew_s: 0.002           # a PD sample pairs only with a PI sample this close
+  stale_timeout_s: 0.005      # no valid pair for this long: INVALID_INPUT keep-alive
+  keepalive_period_s: 0.010
+  diag_period_s: 0.100
+  temperature_stale_s: 0.5
+  timestamp_jump_s: 1.0       # larger gaps (or time going backwards) reset the pipeline
+
+estimator:
+  kind: isothermal            # isothermal (paper eq. 10) | kalman (temperature correction)
+  rate_output: null           # dpi_dt | dpb_dt; null: isothermal → dpi_dt, kalman → dpb_dt
+  isothermal:
+    min_p_i_pa: 2.0e4
+  kalman:
+    pi_noise_pa: 40.0
+    pd_noise_pa: 2.0
+    theta_process_noise_k2_s: 1.0
+    theta_sensor_noise_k: 0.5
+    theta_sensor_lag_s: 2.0
+    gate_sigma: 5.0
+    estimate_heat_transfer: true
+    estimate_pd_offset: true
+    pd_offset_limit_pa: 100.0
+    pd_derivative_cutoff_hz: 80.0

@@ -1,0 +1,1 @@
+"""Estimators: pure objects turning paired measurements into rate estimates."""
