@@ -25,16 +25,19 @@ class Sample:
 
 @dataclass(frozen=True, slots=True)
 class Measurement:
-    """A PD sample paired with the nearest PI sample (never further apart than max_skew).
+    """A PD sample paired with the latest PI sample (never further apart than max_skew).
 
-    ``timestamp_s`` is the PD sample's; ``theta_sensor_k`` is the latest fresh container
-    temperature reading, or None when none is configured or it is stale.
+    ``timestamp_s`` is the PD sample's, ``p_i_timestamp_s`` the PI sample's (it may be up
+    to max_skew older, or newer when frames arrive out of order); ``theta_sensor_k`` is
+    the latest fresh container temperature reading, or None when none is configured or
+    it is stale.
     """
 
     timestamp_s: float
     p_i_pa: float
     p_d_pa: float
     theta_sensor_k: float | None = None
+    p_i_timestamp_s: float | None = None
 
 
 class Health(IntEnum):

@@ -1,0 +1,33 @@
+# rtrate developer entry points. `make test` and `make demo` work on a fresh clone.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+OUT    ?= out
+
+.PHONY: test demo lint bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test,plot]'
+	touch $@
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+demo: $(STAMP)
+	$(BIN)/rtrate design
+	$(BIN)/rtrate replay tests/data/golden.log --output $(OUT)/golden-out.log --csv $(OUT)/golden.csv
+
+lint: $(STAMP)
+	$(BIN)/python -m ruff check rtrate tests bench || true
+	$(BIN)/python -m mypy rtrate
+
+bench: $(STAMP)
+	$(BIN)/python bench/replay_throughput.py
+
+clean:
+	rm -rf $(OUT) .pytest_cache .hypothesis
