@@ -5,6 +5,9 @@ from __future__ import annotations
 from rtrate.samples import Measurement, Quantity, Sample
 
 
+_SLACK_S = 1e-9
+
+
 class Pairer:
     """Pairs each PD sample with the latest PI sample no more than ``max_skew_s`` apart.
 
@@ -17,8 +20,9 @@ class Pairer:
     __slots__ = ("_max_skew_s", "_theta_stale_s", "_pi", "_theta", "unpaired")
 
     def __init__(self, max_skew_s: float, temperature_stale_s: float) -> None:
-        self._max_skew_s = max_skew_s
-        self._theta_stale_s = temperature_stale_s
+        # 1 ns of slack: log timestamps are decimal microseconds, binary floats are not
+        self._max_skew_s = max_skew_s + _SLACK_S
+        self._theta_stale_s = temperature_stale_s + _SLACK_S
         self._pi: Sample | None = None
         self._theta: Sample | None = None
         self.unpaired = 0  # PD samples without a PI sample close enough
