@@ -1,0 +1,322 @@
+"""Sensor frames → validated samples, with the receiver verdicts of CAN-MATRIX.md.
+
+For a frame of a configured input the first rule that applies gives the verdict:
+
+1. remote frame → ``remote_frame``; CAN FD frame → ``fd_frame``
+2. payload length differs from the DBC's → ``bad_length``
+3. (E2E enabled) CRC in byte 7 wrong → ``crc_error``; discarded, the counter does not advance
+4. (E2E enabled) alive counter, :class:`rtrate.e2e.AliveCounterChecker` → ``counter_repeated``
+   or ``counter_jump``, discarded (a gap of 1 to 3 frames is valid, the gap counted lost)
+5. J1939 raw value of the measurement → ``reserved``, ``error_indicator`` or
+   ``not_available`` (the counter has advanced: the frame itself was intact)
+6. raw value outside the DBC's [min|max] → ``out_of_range``
+7. otherwise ``valid``, with a :class:`~rtrate.samples.Sample` in Pa or K.
+
+:class:`FrameDecoder` looks the identifier up in a dict; CAN error frames give
+``error_frame`` whatever their identifier, frames of other identifiers ``ignored``.
+Decoding never raises: any payload of any length gets a verdict.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from enum import Enum
+
+from rtrate.codec import (
+    ByteOrder,
+    MessageLayout,
+    SignalLayout,
+    UnitKind,
+    check_alive_counter_signal,
+    check_crc_signal,
+    si_conversion,
+)
+from rtrate.e2e import AliveCounterChecker, CounterVerdict, e2e_crc
+from rtrate.errors import DbcError
+from rtrate.frames import CanFrame
+from rtrate.samples import Quantity, Sample
+
+
+class Verdict(Enum):
+    """What the receiver made of one frame."""
+
+    VALID = "valid"
+    CRC_ERROR = "crc_error"
+    COUNTER_REPEATED = "counter_repeated"
+    COUNTER_JUMP = "counter_jump"
+    ERROR_INDICATOR = "error_indicator"
+    NOT_AVAILABLE = "not_available"
+    RESERVED = "reserved"
+    OUT_OF_RANGE = "out_of_range"
+    BAD_LENGTH = "bad_length"
+    IGNORED = "ignored"  # not a configured input's identifier
+    ERROR_FRAME = "error_frame"  # CAN error frame (any identifier)
+    REMOTE_FRAME = "remote_frame"  # remote frame with an input's identifier
+    FD_FRAME = "fd_frame"  # CAN FD frame with an input's identifier (the inputs are classic CAN)
+
+    @property
+    def is_rejection(self) -> bool:
+        """True for a frame of a configured input that gave no sample (DIAG_RxRejected)."""
+        return self not in _NOT_REJECTIONS
+
+
+_NOT_REJECTIONS = frozenset({Verdict.VALID, Verdict.IGNORED, Verdict.ERROR_FRAME})
+
+_COUNTER_VERDICTS = {
+    CounterVerdict.COUNTER_REPEATED: Verdict.COUNTER_REPEATED,
+    CounterVerdict.COUNTER_JUMP: Verdict.COUNTER_JUMP,
+}
+
+_UNIT_KIND = {
+    Quantity.P_I: UnitKind.PRESSURE,
+    Quantity.P_D: UnitKind.PRESSURE,
+    Quantity.THETA_I: UnitKind.TEMPERATURE,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class DecodeResult:
+    """Verdict for one frame; ``sample`` only when valid, ``quantity`` when it was an input's."""
+
+    verdict: Verdict
+    sample: Sample | None = None
+    quantity: Quantity | None = None
+
+
+class SensorDecoder:
+    """Turns the frames of one input message into samples of one quantity (Pa or K)."""
+
+    __slots__ = (
+        "_checker",
+        "_counter",
+        "_counter_shift",
+        "_counts",
+        "_data_id",
+        "_e2e",
+        "_intel",
+        "_length",
+        "_offset",
+        "_raw_max",
+        "_raw_min",
+        "_reserved_from",
+        "_results",
+        "_scale",
+        "_sign_bit",
+        "_top_shift",
+        "_value",
+        "_value_mask",
+        "_value_shift",
+        "layout",
+        "quantity",
+    )
+
+    def __init__(
+        self,
+        quantity: Quantity,
+        layout: MessageLayout,
+        value_signal: str,
+        counter_signal: str | None,
+        crc_signal: str | None,
+        e2e_enabled: bool,
+        data_id: int,
+    ) -> None:
+        where = f"input {quantity.value} (message {layout.name})"
+        value = layout.signal(value_signal)
+        if value.multiplexer_ids is not None or value.is_multiplexer:
+            raise DbcError(f"{where}: signal {value.name} is multiplexed; expected a plain signal")
+        # si = raw * scale + offset  (DBC factor and offset composed with the unit's SI map)
+        unit_scale, unit_offset = si_conversion(
+            value.unit, _UNIT_KIND[quantity], f"{where}, signal {value.name}"
+        )
+        self._scale = value.factor * unit_scale
+        self._offset = value.offset * unit_scale + unit_offset
+        self._counter: SignalLayout | None = None
+        if e2e_enabled:
+            if counter_signal is None or crc_signal is None:
+                raise ValueError(
+                    f"{where}: E2E is enabled but the counter signal is {counter_signal!r} and "
+                    f"the CRC signal {crc_signal!r}; expected both names, or E2E disabled"
+                )
+            if isinstance(data_id, bool) or not isinstance(data_id, int) or not (
+                0 <= data_id <= 0xFFFF
+            ):
+                raise ValueError(f"{where}: E2E data ID {data_id!r}; expected 0 to 0xFFFF")
+            self._counter = layout.signal(counter_signal)
+            check_alive_counter_signal(self._counter, where)
+            check_crc_signal(layout, layout.signal(crc_signal), where)
+        self.quantity = quantity
+        self.layout = layout
+        self._length = layout.length
+        self._value = value
+        self._e2e = bool(e2e_enabled)
+        self._data_id = data_id
+        self._checker = AliveCounterChecker()
+        reserved = value.reserved_from
+        self._reserved_from = (1 << 64) if reserved is None else reserved  # never reached
+        self._value_shift = value.start_bit
+        self._value_mask = (1 << value.length) - 1
+        self._sign_bit = 1 << (value.length - 1) if value.is_signed else 0
+        counter_layout = self._counter
+        self._counter_shift = 0 if counter_layout is None else counter_layout.start_bit
+        self._intel = value.byte_order is ByteOrder.LITTLE_ENDIAN and (
+            counter_layout is None or counter_layout.byte_order is ByteOrder.LITTLE_ENDIAN
+        )
+        self._top_shift = max(value.length - 8, 0)
+        self._raw_min = value.raw_min
+        self._raw_max = value.raw_max
+        self._counts: dict[Verdict, int] = dict.fromkeys(Verdict, 0)
+        self._results = {v: DecodeResult(v, None, quantity) for v in Verdict}
+
+    @property
+    def key(self) -> int:
+        """The :func:`rtrate.codec.frame_key` of this input's identifier."""
+        return self.layout.key
+
+    @property
+    def lost_frames(self) -> int:
+        """Frames counted lost from alive-counter gaps since construction."""
+        return self._checker.lost_frames
+
+    @property
+    def counts(self) -> Mapping[Verdict, int]:
+        """Frames of this input per verdict since construction (a copy)."""
+        return dict(self._counts)
+
+    def reset_counter(self) -> None:
+        """Accept the next frame whatever its counter (after start or an input timeout)."""
+        self._checker.reset()
+
+    def _reject(self, verdict: Verdict) -> DecodeResult:
+        self._counts[verdict] += 1
+        return self._results[verdict]
+
+    def decode(self, frame: CanFrame) -> DecodeResult:
+        """Verdict, and the sample when valid, for one frame of this input (never raises)."""
+        if frame.is_remote_frame:
+            return self._reject(Verdict.REMOTE_FRAME)
+        if frame.is_fd:
+            return self._reject(Verdict.FD_FRAME)
+        data = frame.data
+        if len(data) != self._length:
+            return self._reject(Verdict.BAD_LENGTH)
+        intel = self._intel  # then one little-endian word holds the counter and the value
+        word = int.from_bytes(data, "little") if intel else 0
+        if self._e2e:
+            if e2e_crc(self._data_id, data) != data[7]:
+                return self._reject(Verdict.CRC_ERROR)
+            counter = (
+                (word >> self._counter_shift) & 0x0F
+                if intel
+                else self._counter.raw(data)  # type: ignore[union-attr]
+            )
+            checked = self._checker.check(counter)
+            if checked is not CounterVerdict.VALID:
+                return self._reject(_COUNTER_VERDICTS[checked])
+        # raw bits (two's complement for a signed signal, sign applied after the J1939 check)
+        raw = (word >> self._value_shift if intel else self._value.raw(data)) & self._value_mask
+        if raw >= self._reserved_from:
+            top = raw >> self._top_shift
+            if top == 0xFF:
+                return self._reject(Verdict.NOT_AVAILABLE)
+            if top == 0xFE:
+                return self._reject(Verdict.ERROR_INDICATOR)
+            return self._reject(Verdict.RESERVED)
+        if raw & self._sign_bit:
+            raw -= self._value_mask + 1
+        if raw < self._raw_min or raw > self._raw_max:
+            return self._reject(Verdict.OUT_OF_RANGE)
+        self._counts[Verdict.VALID] += 1
+        quantity = self.quantity
+        sample = Sample(quantity, frame.timestamp_s, raw * self._scale + self._offset)
+        return DecodeResult(Verdict.VALID, sample, quantity)
+
+
+class FrameDecoder:
+    """Dispatches frames by identifier to the input decoders and counts every verdict."""
+
+    __slots__ = ("_by_key", "_by_quantity", "_error_frame", "_ignored", "_other_counts")
+
+    def __init__(self, decoders: Iterable[SensorDecoder]) -> None:
+        self._by_key: dict[int, SensorDecoder] = {}
+        self._by_quantity: dict[Quantity, SensorDecoder] = {}
+        for decoder in decoders:
+            layout = decoder.layout
+            other = self._by_key.get(decoder.key)
+            if other is not None:
+                raise ValueError(
+                    f"inputs {other.quantity.value} and {decoder.quantity.value} both use "
+                    f"identifier 0x{layout.frame_id:X} (message {layout.name}); "
+                    "expected one input per identifier"
+                )
+            if decoder.quantity in self._by_quantity:
+                raise ValueError(
+                    f"input {decoder.quantity.value} has two decoders; expected one per quantity"
+                )
+            self._by_key[decoder.key] = decoder
+            self._by_quantity[decoder.quantity] = decoder
+        self._other_counts = {Verdict.IGNORED: 0, Verdict.ERROR_FRAME: 0}
+        self._error_frame = DecodeResult(Verdict.ERROR_FRAME)
+        self._ignored = DecodeResult(Verdict.IGNORED)
+
+    def decode(self, frame: CanFrame) -> DecodeResult:
+        """Verdict, and the sample when valid, for one received frame (never raises)."""
+        if frame.is_error_frame:
+            self._other_counts[Verdict.ERROR_FRAME] += 1
+            return self._error_frame
+        decoder = self._by_key.get((frame.arbitration_id << 1) | bool(frame.is_extended_id))
+        if decoder is None:
+            self._other_counts[Verdict.IGNORED] += 1
+            return self._ignored
+        return decoder.decode(frame)
+
+    def reset_counters(self, quantity: Quantity | None = None) -> None:
+        """Accept the next frame of ``quantity`` (of every input if None) whatever its counter."""
+        if quantity is None:
+            for decoder in self._by_quantity.values():
+                decoder.reset_counter()
+        else:
+            self.decoder(quantity).reset_counter()
+
+    def decoder(self, quantity: Quantity) -> SensorDecoder:
+        """The decoder of ``quantity``; a ValueError lists the configured inputs."""
+        decoder = self._by_quantity.get(quantity)
+        if decoder is None:
+            have = ", ".join(q.value for q in self._by_quantity) or "none"
+            raise ValueError(f"no input {quantity.value} is configured; configured: {have}")
+        return decoder
+
+    @property
+    def quantities(self) -> tuple[Quantity, ...]:
+        """The configured inputs, in construction order."""
+        return tuple(self._by_quantity)
+
+    @property
+    def counts(self) -> Mapping[Verdict, int]:
+        """Frames per verdict since construction, every input and the non-input results."""
+        total = dict.fromkeys(Verdict, 0)
+        for decoder in self._by_quantity.values():
+            for verdict, count in decoder.counts.items():
+                total[verdict] += count
+        total.update(self._other_counts)
+        return total
+
+    @property
+    def accepted_frames(self) -> int:
+        """Input frames that gave a valid sample."""
+        return sum(d.counts[Verdict.VALID] for d in self._by_quantity.values())
+
+    @property
+    def rejected_frames(self) -> int:
+        """Input frames that gave no sample, for any reason (DIAG_RxRejected)."""
+        return sum(n for v, n in self.counts.items() if v.is_rejection)
+
+    @property
+    def lost_frames(self) -> int:
+        """Frames counted lost from alive-counter gaps, all inputs."""
+        return sum(d.lost_frames for d in self._by_quantity.values())
+
+    def lost_frames_of(self, quantity: Quantity) -> int:
+        """Frames of ``quantity`` counted lost from alive-counter gaps."""
+        return self.decoder(quantity).lost_frames
+

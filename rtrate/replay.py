@@ -1,0 +1,157 @@
+"""`rtrate replay`: the live pipeline over a recorded log, deterministic to the byte."""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+from rtrate.config import Config
+from rtrate.errors import LogFormatError
+from rtrate.frames import CanFrame
+from rtrate.logio import BadLine, CandumpWriter, DropCount, LogReader
+from rtrate.pipeline import Pipeline
+from rtrate.samples import RateStatus
+
+CSV_HEADER = "t_s,p_i_kpa,p_d_kpa,p_b_kpa,dpdt_kpa_s,temperature_c,status\n"
+_MAX_REPORTED_BAD_LINES = 20
+
+
+@dataclass(slots=True)
+class ReplaySummary:
+    """What a replay read, rejected and produced."""
+
+    input_path: str
+    estimator: str
+    frames_read: int = 0
+    sensor_frames: int = 0
+    accepted: int = 0
+    bad_lines: int = 0
+    dropped_by_kernel: int = 0
+    rejections: dict[str, int] = field(default_factory=dict)
+    outputs_by_status: dict[str, int] = field(default_factory=dict)
+    bad_line_reports: list[str] = field(default_factory=list)
+    diag_frames: int = 0
+
+    def format(self) -> str:
+        """Multi-line human summary."""
+        lines = [
+            f"replay of {self.input_path} with the {self.estimator} estimator",
+            f"  frames read        {self.frames_read}",
+            f"  sensor frames      {self.sensor_frames} ({self.accepted} accepted)",
+            f"  malformed lines    {self.bad_lines}",
+        ]
+        if self.dropped_by_kernel:
+            lines.append(f"  kernel drops       {self.dropped_by_kernel} (DROPCOUNT lines)")
+        if self.rejections:
+            lines.append("  rejections")
+            lines += [f"    {k:<18} {v}" for k, v in sorted(self.rejections.items())]
+        lines.append("  BRAKE_RATE outputs")
+        lines += [f"    {k:<18} {v}" for k, v in self.outputs_by_status.items()]
+        lines.append(f"  RTRATE_DIAG        {self.diag_frames}")
+        for report in self.bad_line_reports:
+            lines.append(f"  bad line: {report}")
+        if self.bad_lines > len(self.bad_line_reports):
+            lines.append(f"  ... and {self.bad_lines - len(self.bad_line_reports)} more bad lines")
+        return "\n".join(lines)
+
+
+def replay(
+    input_path: Path,
+    config: Config,
+    *,
+    output: Path | None = None,
+    csv_path: Path | None = None,
+    strict: bool = False,
+    progress: TextIO | None = None,
+) -> ReplaySummary:
+    """Run ``config``'s pipeline over a log; write the frames rtrate would send and a CSV.
+
+    Raises LogFormatError on the first malformed line when ``strict``.
+    """
+    pipeline = Pipeline(config)
+    summary = ReplaySummary(str(input_path), pipeline.estimator.name)
+    rate_id = pipeline.rate_frame_id
+    writer = CandumpWriter(output) if output else None
+    csv = csv_path.open("w", encoding="ascii", newline="\n") if csv_path else None
+    try:
+        if csv:
+            csv.write(CSV_HEADER)
+        with LogReader(input_path) as reader:
+            meter = _Progress(progress, reader.total_bytes) if progress else None
+            for n, item in enumerate(reader):
+                if isinstance(item, CanFrame):
+                    out = pipeline.process(item)
+                elif isinstance(item, BadLine):
+                    summary.bad_lines += 1
+                    report = f"{item.source}:{item.line_number}: {item.reason}: {item.text!r}"
+                    if strict:
+                        raise LogFormatError(item.source, item.line_number, f"{item.reason}: {item.text!r}")
+                    if len(summary.bad_line_reports) < _MAX_REPORTED_BAD_LINES:
+                        summary.bad_line_reports.append(report)
+                    continue
+                elif isinstance(item, DropCount):
+                    summary.dropped_by_kernel += item.count
+                    continue
+                else:  # pragma: no cover - LogItem is closed
+                    continue
+                for frame in out:
+                    if writer:
+                        writer.write(frame)
+                    if frame.arbitration_id == rate_id:
+                        if csv:
+                            csv.write(pipeline.csv_row(frame))
+                    else:
+                        summary.diag_frames += 1
+                if meter and n % 4096 == 0:
+                    meter.update(reader.bytes_read)
+            if meter:
+                meter.finish()
+            stats = reader.stats
+        summary.frames_read = stats.frames
+    finally:
+        if writer:
+            writer.stop()
+        if csv:
+            csv.close()
+    counters = pipeline.counters
+    summary.sensor_frames = counters.sensor_frames
+    summary.accepted = counters.accepted
+    rejections = Counter({v.value: n for v, n in pipeline.decoder.counts.items() if n and v.value != "valid" and v.value != "ignored"})
+    if counters.implausible:
+        rejections["implausible_p_i"] = counters.implausible
+    if counters.unpaired:
+        rejections["unpaired_pd"] = counters.unpaired
+    summary.rejections = dict(rejections)
+    summary.outputs_by_status = {
+        s.name: pipeline.outputs_by_status[s] for s in RateStatus if pipeline.outputs_by_status[s]
+    }
+    return summary
+
+
+class _Progress:
+    """A one-line progress bar on a terminal stream."""
+
+    def __init__(self, stream: TextIO, total: int | None) -> None:
+        self._stream = stream
+        self._total = total or 0
+
+    def update(self, done: int) -> None:
+        if self._total <= 0:
+            return
+        share = min(done / self._total, 1.0)
+        bar = "#" * int(share * 30)
+        self._stream.write(f"\rreplay [{bar:<30}] {share * 100:5.1f} %")
+        self._stream.flush()
+
+    def finish(self) -> None:
+        self.update(self._total)
+        self._stream.write("\n")
+        self._stream.flush()
+
+
+def progress_stream() -> TextIO | None:
+    """stderr when it is a terminal, else None (no progress bar in logs and CI)."""
+    return sys.stderr if sys.stderr.isatty() else None

@@ -1,0 +1,174 @@
+"""The pure pipeline: estimates, statuses, staleness and keep-alive timing, DIAG, resets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cantools
+import pytest
+
+from rtrate.config import BUNDLED_CONFIG_PATH, load_config
+from rtrate.frames import CanFrame
+from rtrate.pipeline import Pipeline
+from rtrate.samples import RateStatus
+from tests.synth import DBC, T0, encoders, stream
+
+DB = cantools.database.load_file(DBC)
+RATE = DB.get_message_by_name("BRAKE_RATE")
+DIAG = DB.get_message_by_name("RTRATE_DIAG")
+RATE_ID = RATE.frame_id & 0x1FFFFFFF
+DIAG_ID = DIAG.frame_id & 0x1FFFFFFF
+CONFIG = load_config(BUNDLED_CONFIG_PATH)
+K = CONFIG.rate_coefficient_per_pa_s()
+
+
+def run(frames: list[CanFrame], config=CONFIG) -> tuple[Pipeline, list[CanFrame]]:  # type: ignore[no-untyped-def]
+    pipeline = Pipeline(config)
+    out: list[CanFrame] = []
+    for frame in frames:
+        out.extend(pipeline.process(frame))
+    return pipeline, out
+
+
+def rate_frames(out: list[CanFrame]) -> list[tuple[float, dict]]:  # type: ignore[type-arg]
+    return [(f.timestamp_s, RATE.decode(f.data, decode_choices=False)) for f in out if f.arbitration_id == RATE_ID]
+
+
+def test_steady_fill_gives_the_isothermal_rate_on_every_pd_sample() -> None:
+    frames = stream(0.05, lambda t: 200.0, lambda t: 1.0)
+    pipeline, out = run(frames)
+    rates = rate_frames(out)
+    pd_times = [f.timestamp_s for f in frames if f.arbitration_id == 0x0CFF5181]
+    valid = [(t, v) for t, v in rates if v["RATE_Status"] == RateStatus.VALID]
+    # one estimate per PD sample, stamped with that PD frame's timestamp
+    assert [t for t, _ in valid] == pd_times
+    expected_kpa_s = K * 200e3 * 1e3 / 1e3  # K p_i p_d in Pa/s → kPa/s
+    for _, v in valid:
+        assert v["RATE_DpDt"] == pytest.approx(expected_kpa_s, abs=0.5)
+        assert v["RATE_Pressure"] == pytest.approx(201.0, abs=0.01)
+        assert v["RATE_Temperature"] == 20  # ambient 293 K
+    # the only other BRAKE_RATE frame is the INITIALISING one at start
+    assert [v["RATE_Status"] for _, v in rates if v["RATE_Status"] != 0] == [RateStatus.INITIALISING]
+    assert pipeline.counters.accepted == len(frames)
+
+
+def test_counters_and_crcs_of_the_output_are_consecutive_and_valid() -> None:
+    from rtrate.e2e import e2e_crc
+
+    _, out = run(stream(0.03, lambda t: 150.0, lambda t: 0.5))
+    counters = [f.data[6] & 0x0F for f in out if f.arbitration_id == RATE_ID]
+    assert counters == [i % 16 for i in range(len(counters))]
+    assert all(e2e_crc(0xFF60, f.data) == f.data[7] for f in out if f.arbitration_id == RATE_ID)
+
+
+def test_outage_gives_invalid_input_keepalives_then_recovers() -> None:
+    # both sensors silent from 20 ms to 60 ms
+    frames = stream(0.1, lambda t: 200.0, lambda t: 1.0, skip=lambda t: 0.020 <= t < 0.060)
+    pipeline, out = run(frames)
+    rates = rate_frames(out)
+    invalid = [round(t - T0, 4) for t, v in rates if v["RATE_Status"] == RateStatus.INVALID_INPUT]
+    last_pd_before = 0.0194
+    # first keep-alive stale_timeout after the last valid pair, then every 10 ms
+    assert invalid == [round(last_pd_before + 0.005 + 0.010 * k, 4) for k in range(4)]
+    for t, v in rates:
+        if v["RATE_Status"] == RateStatus.INVALID_INPUT:
+            raw = RATE.decode(next(f.data for f in out if f.timestamp_s == t and f.arbitration_id == RATE_ID),
+                              decode_choices=False, scaling=False)
+            assert raw["RATE_DpDt"] == 0xFE00 and raw["RATE_Pressure"] == 0xFE00
+    # valid output returns with the first pair after the outage; counters were resynchronised
+    after = [v for t, v in rates if t > T0 + 0.060]
+    assert after and all(v["RATE_Status"] == RateStatus.VALID for v in after)
+    assert pipeline.counters.resets == 1
+
+
+def test_pd_without_fresh_pi_is_never_published_as_valid() -> None:
+    # PI stops at 30 ms; PD goes on
+    pi_enc, pd_enc, _ = encoders()
+    frames = []
+    for k in range(60):
+        t = T0 + k * 1e-3
+        if k < 30:
+            frames.append(pi_enc.frame(t, 200.0))
+        frames.append(pd_enc.frame(t + 0.0004, 1.0))
+    pipeline, out = run(frames)
+    rates = rate_frames(out)
+    last_valid = max(t for t, v in rates if v["RATE_Status"] == RateStatus.VALID)
+    # PI at 29 ms pairs PD samples up to 31 ms (skew ≤ 2 ms): the last is at 30.4 ms
+    assert last_valid == pytest.approx(T0 + 0.0304, abs=1e-6)
+    later = [v["RATE_Status"] for t, v in rates if t > last_valid]
+    assert later and set(later) == {RateStatus.INVALID_INPUT}
+    assert pipeline.counters.unpaired > 0
+
+
+def test_initialising_keepalive_before_the_first_pair() -> None:
+    pd_enc = encoders()[1]
+    frames = [pd_enc.frame(T0 + k * 1e-3, 1.0) for k in range(25)]
+    _, out = run(frames)
+    statuses = [(round(t - T0, 4), v["RATE_Status"]) for t, v in rate_frames(out)]
+    assert statuses == [(0.0, 3), (0.01, 3), (0.02, 3)]
+    raw = RATE.decode(out[0].data, decode_choices=False, scaling=False)
+    assert raw["RATE_DpDt"] == 0xFFFF and raw["RATE_Pressure"] == 0xFFFF
+
+
+def test_diag_pages_every_100_ms_decode_with_cantools() -> None:
+    frames = stream(0.25, lambda t: 200.0, lambda t: 1.0)
+    pipeline, out = run(frames)
+    diag = [f for f in out if f.arbitration_id == DIAG_ID]
+    assert [round(f.timestamp_s - T0, 4) for f in diag] == [0.1] * 4 + [0.2] * 4
+    pages = [DIAG.decode(f.data, decode_choices=False) for f in diag]
+    assert [p["DIAG_Page"] for p in pages] == [0, 1, 2, 3] * 2
+    assert pages[0]["DIAG_Estimator"] == 0
+    assert pages[0]["DIAG_TimeConstant"] == pytest.approx(1e3 / (K * 200e3), abs=0.002)
+    # frames accepted before t = 0.2 s: 200 PI + 200 PD (the one at 0.2 s itself comes after)
+    assert pages[5]["DIAG_RxSensorFrames"] == 400
+    assert pages[5]["DIAG_RxRejected"] == 0
+
+
+def test_crc_errors_and_reserved_values_are_rejected_not_published() -> None:
+    pi_enc, pd_enc, _ = encoders()
+    frames = [pi_enc.frame(T0, 200.0), pd_enc.frame(T0 + 0.0004, 1.0, corrupt_crc=True),
+              pd_enc.raw_frame(T0 + 0.0005, 0xFE00), pd_enc.raw_frame(T0 + 0.0006, 0xFFFF)]
+    pipeline, out = run(frames)
+    assert [v["RATE_Status"] for _, v in rate_frames(out)] == [RateStatus.INITIALISING]
+    counts = {v.value: n for v, n in pipeline.decoder.counts.items() if n}
+    assert counts == {"valid": 1, "crc_error": 1, "error_indicator": 1, "not_available": 1}
+
+
+def test_saturated_rate_is_degraded_and_laminar_limit_is_degraded() -> None:
+    # p_d = 30 kPa at p_i = 200 kPa: K p_i p_d ≈ 45 MPa/s, beyond RATE_DpDt's range
+    _, out = run(stream(0.01, lambda t: 200.0, lambda t: 30.0))
+    statuses = {v["RATE_Status"] for _, v in rate_frames(out)} - {RateStatus.INITIALISING}
+    assert statuses == {RateStatus.DEGRADED}
+    # p_d = 2 kPa at 200 kPa: 3000 kPa/s, Re above 2000 but encodable
+    _, out = run(stream(0.01, lambda t: 200.0, lambda t: 2.0))
+    values = [v for _, v in rate_frames(out) if v["RATE_Status"] != RateStatus.INITIALISING]
+    assert {v["RATE_Status"] for v in values} == {RateStatus.DEGRADED}
+    assert values[0]["RATE_DpDt"] == pytest.approx(K * 200e3 * 2e3 / 1e3, abs=1)
+
+
+def test_time_going_backwards_restarts_cleanly() -> None:
+    first = stream(0.02, lambda t: 200.0, lambda t: 1.0)
+    second = [CanFrame(f.timestamp_s - 10.0, f.arbitration_id, f.data, True, "can0") for f in first]
+    pipeline, out = run(first + second)
+    rates = rate_frames(out)
+    # after the jump: INITIALISING keep-alive at the new start, then VALID again
+    jumped = [v["RATE_Status"] for t, v in rates if t < T0]
+    assert jumped[0] == RateStatus.INITIALISING and RateStatus.VALID in jumped
+    assert pipeline.counters.resets == 1
+
+
+def test_stop_frame_is_not_available() -> None:
+    pipeline, _ = run(stream(0.005, lambda t: 200.0, lambda t: 1.0))
+    frame = pipeline.stop_frame(T0 + 1.0)
+    decoded = RATE.decode(frame.data, decode_choices=False, scaling=False)
+    assert decoded["RATE_Status"] == RateStatus.NOT_AVAILABLE and decoded["RATE_DpDt"] == 0xFFFF
+
+
+def test_bad_mapping_in_config_is_a_config_error(tmp_path: Path) -> None:
+    from rtrate.config import parse_config
+    from rtrate.errors import ConfigError
+
+    config = parse_config(f"can: {{dbc: {DBC}, inputs: {{p_d: {{signal: PD_Presure}}}}}}")
+    with pytest.raises(ConfigError) as info:
+        Pipeline(config)
+    assert info.value.key_path == "can.inputs.p_d" and "PD_Presure" in str(info.value)
