@@ -131,6 +131,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rtrate: DBC error: {err}", file=sys.stderr)
         return EXIT_CONFIG
     except LogFormatError as err:
+        if err.line_number == 0:  # the file as a whole: missing, unreadable, unknown format
+            print(f"rtrate: error: {err}", file=sys.stderr)
+            return EXIT_ERROR
         print(f"rtrate: malformed input: {err}", file=sys.stderr)
         return EXIT_STRICT
     except RtrateError as err:

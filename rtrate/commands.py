@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
+from pathlib import Path
 
 Registrar = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 
@@ -20,4 +21,48 @@ def _simulate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg
     p.set_defaults(func=sim_cli.run)
 
 
-REGISTRARS: list[Registrar] = []
+def _study(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from rtrate.sim import cli as sim_cli
+
+    p = sub.add_parser("study", help="parameter studies of V, n, r, L (paper Figs. 6 and 12)")
+    sim_cli.add_study_arguments(p)
+    p.set_defaults(func=sim_cli.run_study_cli)
+
+
+def _plot(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("plot", help="plot a replay CSV against a simulator truth CSV (PNG)")
+    p.add_argument("replay_csv", type=Path, metavar="REPLAY.csv")
+    p.add_argument("truth_csv", type=Path, metavar="TRUTH.csv")
+    p.add_argument("--output", "-o", type=Path, required=True, metavar="OUT.png")
+    p.add_argument("--title", default=None)
+    p.set_defaults(func=_run_plot)
+
+
+def _run_plot(args: argparse.Namespace) -> int:
+    from rtrate.plotting import plot_comparison
+
+    print(plot_comparison(args.replay_csv, args.truth_csv, args.output, args.title))
+    return 0
+
+
+def _evaluate(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("evaluate", help="accuracy of a replay CSV against a simulator truth CSV")
+    p.add_argument("replay_csv", type=Path, metavar="REPLAY.csv")
+    p.add_argument("truth_csv", type=Path, metavar="TRUTH.csv")
+    p.add_argument("--mask-ms", type=float, default=5.0,
+                   help="leave out this long after each valve switch in the masked figures")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run_evaluate)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from rtrate.evaluate import accuracy, load_estimates, load_truth
+
+    acc = accuracy(load_estimates(args.replay_csv), load_truth(args.truth_csv), args.mask_ms * 1e-3)
+    print(json.dumps(acc.to_dict(), indent=2) if args.json else acc.format())
+    return 0
+
+
+REGISTRARS: list[Registrar] = [_simulate, _study, _plot, _evaluate]

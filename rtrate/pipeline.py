@@ -91,7 +91,7 @@ class Pipeline:
         self.outputs_by_status: Counter[RateStatus] = Counter()
         self.last_estimate: Estimate | None = None
         self.last_measurement: Measurement | None = None
-        self.last_data_frame: CanFrame | None = None  # the BRAKE_RATE frame of last_measurement
+        self.last_data_frame: CanFrame | None = None  # the BRAKE_RATE frame last_measurement caused
         self._rate_layout = rate_layout
         self.last_status = RateStatus.INITIALISING
         self._started = False
@@ -195,13 +195,13 @@ class Pipeline:
         if status is RateStatus.INITIALISING:
             # Still warming up; the inputs are fresh all the same.
             self._last_pair_t = t
-            out.append(self._rate_frame(t, None, status))
-            return out
-        if not (math.isfinite(estimate.rate_pa_s) and math.isfinite(estimate.pressure_pa)):
-            out.append(self._rate_frame(t, None, RateStatus.INVALID_INPUT))
-            return out
-        self._last_pair_t = t
-        frame_out = self._rate_frame(t, estimate, status)
+            frame_out = self._rate_frame(t, None, status)
+        elif not (math.isfinite(estimate.rate_pa_s) and math.isfinite(estimate.pressure_pa)
+                  and math.isfinite(estimate.temperature_k)):
+            frame_out = self._rate_frame(t, None, RateStatus.INVALID_INPUT)
+        else:
+            self._last_pair_t = t
+            frame_out = self._rate_frame(t, estimate, status)
         self.last_data_frame = frame_out
         out.append(frame_out)
         return out

@@ -1,0 +1,104 @@
+"""`rtrate plot`: an estimate against the truth, in the manner of the paper's Figs. 19-20.
+
+Panels: true dp_b/dt, rtrate's published rate and a finite difference of the measured
+brake pressure (p_i + p_d); the error of rtrate's rate; the container temperature (truth
+and the estimator's). matplotlib comes with the ``plot`` extra and is imported lazily.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtrate.errors import RtrateError
+from rtrate.evaluate import PUBLISHED, Truth, accuracy, load_estimates, load_truth
+
+INSTALL_HINT = "matplotlib is not installed; install the plot extra: pip install 'rtrate[plot]'"
+
+
+def require_matplotlib() -> Any:
+    """The pyplot module with a file-only backend, or RtrateError with the install hint."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as err:
+        raise RtrateError(INSTALL_HINT) from err
+    return plt
+
+
+def _replay_columns(replay_csv: Path) -> dict[str, np.ndarray]:
+    cols: dict[str, list[float]] = {"t": [], "p_b": [], "rate": [], "temp": []}
+    with replay_csv.open(newline="") as fh:
+        for row in csv.DictReader(fh):
+            if not row["p_d_kpa"]:
+                continue
+            published = row["status"] in PUBLISHED
+            cols["t"].append(float(row["t_s"]))
+            cols["p_b"].append(float(row["p_i_kpa"]) + float(row["p_d_kpa"]))
+            cols["rate"].append(float(row["dpdt_kpa_s"]) if published and row["dpdt_kpa_s"] else np.nan)
+            cols["temp"].append(float(row["temperature_c"]) if row["temperature_c"] else np.nan)
+    return {k: np.asarray(v) for k, v in cols.items()}
+
+
+def finite_difference_kpa_s(t_s: np.ndarray, p_kpa: np.ndarray) -> np.ndarray:
+    """Backward difference of a sampled pressure, kPa/s (what differentiating a sensor gives)."""
+    rate = np.full(t_s.shape, np.nan)
+    dt = np.diff(t_s)
+    good = dt > 0
+    rate[1:][good] = np.diff(p_kpa)[good] / dt[good]
+    return rate
+
+
+def plot_comparison(replay_csv: Path, truth_csv: Path, out_png: Path, title: str | None = None) -> Path:
+    """Write the comparison figure; returns its path."""
+    plt = require_matplotlib()
+    truth: Truth = load_truth(truth_csv)
+    try:
+        rep = _replay_columns(replay_csv)
+    except (OSError, KeyError, ValueError) as err:
+        raise RtrateError(f"{replay_csv}: cannot read replay CSV: {err}") from err
+    if rep["t"].size == 0:
+        raise RtrateError(f"{replay_csv}: no estimate rows to plot")
+    acc = accuracy(load_estimates(replay_csv), truth)
+    t0 = truth.t_s[0]
+    tt = truth.t_s - t0
+    te = rep["t"] - t0
+    fd = finite_difference_kpa_s(rep["t"], rep["p_b"])
+    err = rep["rate"] - np.interp(rep["t"], truth.t_s, truth.dpb_dt_pa_s) / 1e3
+
+    fig, axes = plt.subplots(3, 1, figsize=(9.0, 8.5), sharex=True,
+                             gridspec_kw={"height_ratios": [3, 1.4, 1.4]})
+    ax = axes[0]
+    ax.plot(te, fd, color="0.75", lw=0.6, label="finite difference of p_i + p_d")
+    ax.plot(tt, truth.dpb_dt_pa_s / 1e3, color="k", lw=1.2, label="true dp_b/dt")
+    ax.plot(te, rep["rate"], color="tab:red", lw=1.0, label="rtrate RATE_DpDt")
+    span = np.nanmax(np.abs(truth.dpb_dt_pa_s[np.abs(truth.dpb_dt_pa_s) < 3 * acc.peak_rate_kpa_s * 1e3])) / 1e3
+    ax.set_ylim(-1.3 * span, 1.3 * span)
+    ax.set_ylabel("rate / kPa/s")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title or f"{replay_csv.name} vs {truth_csv.name}: RMS {acc.rms_pct:.2f} % "
+                 f"({acc.rms_masked_pct:.2f} % masked), p99 {acc.p99_pct:.2f} % of peak")
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    ax.plot(te, err, color="tab:red", lw=0.8)
+    lim = max(0.1 * acc.peak_rate_kpa_s, float(np.nanpercentile(np.abs(err), 99.5)) * 1.2)
+    ax.set_ylim(-lim, lim)
+    ax.set_ylabel("error / kPa/s")
+    ax.grid(alpha=0.3)
+    ax = axes[2]
+    ax.plot(tt, truth.theta_i_k - 273.15, color="k", lw=1.0, label="true container θ_i")
+    ax.plot(te, rep["temp"], color="tab:blue", lw=0.8, label="estimator's θ")
+    ax.set_ylabel("θ / °C")
+    ax.set_xlabel("time / s")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
