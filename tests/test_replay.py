@@ -1,0 +1,161 @@
+"""`rtrate replay` end to end: generated logs, odd lines, determinism, never VALID from garbage."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import cantools
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from rtrate.cli import EXIT_ERROR, EXIT_STRICT, main
+from rtrate.config import BUNDLED_CONFIG_PATH, load_config
+from rtrate.decoder import Verdict
+from rtrate.e2e import e2e_crc
+from rtrate.frames import CanFrame
+from rtrate.logio import format_candump_line
+from rtrate.pipeline import Pipeline
+from rtrate.replay import CSV_HEADER, replay
+from rtrate.samples import RateStatus
+from tests.synth import DBC, T0, stream, write_candump
+
+DB = cantools.database.load_file(DBC)
+RATE = DB.get_message_by_name("BRAKE_RATE")
+CONFIG = load_config(BUNDLED_CONFIG_PATH)
+PI_ID, PD_ID, TI_ID = 0x0CFF5080, 0x0CFF5181, 0x18FF5282
+
+
+def ramp_log(path: Path, duration_s: float = 0.3) -> Path:
+    # p_i rising, p_d shaped like an application: 0 → 1.5 kPa → 0
+    return write_candump(
+        stream(duration_s, lambda t: 101.3 + 400.0 * t, lambda t: 1.5 * max(0.0, 1.0 - abs(t - 0.15) / 0.15)),
+        path,
+    )
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_replay_output_decodes_with_cantools_and_matches_the_csv(tmp_path: Path) -> None:
+    log = ramp_log(tmp_path / "in.log")
+    out, csv = tmp_path / "out.log", tmp_path / "out.csv"
+    summary = replay(log, CONFIG, output=out, csv_path=csv)
+    assert summary.sensor_frames == summary.accepted == 600
+    assert summary.outputs_by_status == {"VALID": 300, "INITIALISING": 1}
+    assert summary.diag_frames == 4 * 2  # at 0.1 s and 0.2 s (the log ends before 0.3 s)
+    rows = csv.read_text().splitlines()
+    assert rows[0] + "\n" == CSV_HEADER
+    frames = [line for line in out.read_text().splitlines() if "0CFF6090#" in line]
+    assert len(frames) == len(rows) - 1
+    k = CONFIG.rate_coefficient_per_pa_s()
+    for line, row in zip(frames, rows[1:]):
+        ts, _, frame = line.split()
+        decoded = RATE.decode(bytes.fromhex(frame.split("#")[1]), decode_choices=False)
+        t_s, p_i, p_d, p_b, rate, _temp, status = row.split(",")
+        assert ts.strip("()") == t_s
+        if status == "VALID":
+            assert decoded["RATE_Status"] == 0
+            assert decoded["RATE_DpDt"] == pytest.approx(float(rate))
+            assert float(rate) == pytest.approx(k * float(p_i) * 1e3 * float(p_d) * 1e3 / 1e3, abs=0.51)
+            assert decoded["RATE_Pressure"] == pytest.approx(float(p_b), abs=0.011)
+
+
+def test_two_runs_give_byte_identical_outputs(tmp_path: Path) -> None:
+    log = ramp_log(tmp_path / "in.log")
+    for run in ("a", "b"):
+        assert main(["replay", str(log), "--output", str(tmp_path / f"{run}.log"),
+                     "--csv", str(tmp_path / f"{run}.csv"), "--quiet"]) == 0
+    assert digest(tmp_path / "a.log") == digest(tmp_path / "b.log")
+    assert digest(tmp_path / "a.csv") == digest(tmp_path / "b.csv")
+
+
+def test_real_candump_oddities_are_accepted_and_malformed_lines_reported(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    lines = ramp_log(tmp_path / "base.log", 0.02).read_text().splitlines()
+    odd = [
+        "",
+        "DROPCOUNT: dropped 3 CAN frames on 'can0' socket (total drops 3)",
+        "(1700000000.000050) can0 20000004#0004000000000000",  # error frame
+        "(1700000000.000060) can0 123#R",  # remote frame
+        "(1700000000.000070) can0 0CFF5181##1" + "00" * 12,  # CAN FD frame on a sensor id
+        lines[0] + " R",  # direction suffix
+        "(1700000000.000080) can0 18FEF100#FFFFFFFFFFFFFFFF",  # unrelated id
+        "this is not a frame",
+        "(1700000000.000090) can0 0CFF5080#ZZ",
+    ]
+    log = tmp_path / "odd.log"
+    log.write_text("\n".join(odd[:6] + lines[1:10] + odd[6:] + lines[10:]) + "\n")
+    assert main(["replay", str(log)]) == 0
+    out = capsys.readouterr().out
+    assert "malformed lines    2" in out
+    assert "odd.log:17:" in out and "odd.log:18:" in out
+    assert "kernel drops       3" in out
+    assert "fd_frame" in out
+    # --strict turns the first malformed line into a non-zero exit, without a traceback
+    assert main(["replay", str(log), "--strict", "--quiet"]) == EXIT_STRICT
+    err = capsys.readouterr().err
+    assert "odd.log:17" in err and "Traceback" not in err
+
+
+def test_missing_input_is_a_clear_error(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    assert main(["replay", str(tmp_path / "nope.log")]) == EXIT_ERROR
+    assert "nope.log" in capsys.readouterr().err
+
+
+def _sensor_frame(can_id: int, data: bytes, t: float, fix_crc: bool) -> CanFrame:
+    data_id = {PI_ID: 0xFF50, PD_ID: 0xFF51, TI_ID: 0xFF52}.get(can_id)
+    if fix_crc and data_id is not None and len(data) == 8:
+        data = data[:7] + bytes([e2e_crc(data_id, data)])
+    return CanFrame(t, can_id, data, True, "can0")
+
+
+frames_strategy = st.lists(
+    st.tuples(
+        st.sampled_from([PI_ID, PD_ID, TI_ID, 0x0CFF6090, 0x123]),
+        st.binary(min_size=0, max_size=9),
+        st.floats(min_value=0.0, max_value=0.004),
+        st.booleans(),
+    ),
+    max_size=60,
+)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(frames_strategy)
+def test_random_frames_never_raise_and_valid_only_from_valid_pairs(spec: list) -> None:  # type: ignore[type-arg]
+    pipeline = Pipeline(CONFIG)
+    t = T0
+    valid_pd_times: set[float] = set()
+    for can_id, data, dt, fix in spec:
+        t = round(t + dt, 6)
+        frame = _sensor_frame(can_id, data, t, fix)
+        before = pipeline.decoder.counts.get(Verdict.VALID, 0)
+        out = pipeline.process(frame)
+        if can_id == PD_ID and pipeline.decoder.counts.get(Verdict.VALID, 0) > before:
+            valid_pd_times.add(t)
+        for o in out:
+            if o.arbitration_id == 0x0CFF6090:
+                decoded = RATE.decode(o.data, decode_choices=False, scaling=False)
+                if decoded["RATE_Status"] in (RateStatus.VALID, RateStatus.DEGRADED):
+                    # a published value only ever comes from a PD frame that decoded valid
+                    assert o.timestamp_s in valid_pd_times
+                    assert decoded["RATE_DpDt"] < 0xFB00 and decoded["RATE_Pressure"] < 0xFB00
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.text(alphabet="()0123456789.# abcdefABCDEFRTxX_-:can\t", max_size=60), max_size=40))
+def test_random_log_lines_never_raise(tmp_path_factory, lines: list[str]) -> None:  # type: ignore[no-untyped-def]
+    path = tmp_path_factory.mktemp("h") / "r.log"
+    path.write_text("\n".join(lines) + "\n")
+    summary = replay(path, CONFIG)
+    assert summary.outputs_by_status.get("VALID", 0) == 0
+
+
+def test_format_of_output_lines_is_candump(tmp_path: Path) -> None:
+    log = ramp_log(tmp_path / "in.log", 0.01)
+    out = tmp_path / "o.log"
+    replay(log, CONFIG, output=out)
+    first = out.read_text().splitlines()[0]
+    assert first == format_candump_line(CanFrame(T0, 0x0CFF6090, bytes.fromhex(first.split("#")[1]), True, "can0"))
