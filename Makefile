@@ -19,8 +19,12 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
+	@mkdir -p $(OUT)
 	$(BIN)/rtrate design
-	$(BIN)/rtrate replay tests/data/golden.log --output $(OUT)/golden-out.log --csv $(OUT)/golden.csv
+	$(BIN)/rtrate simulate --scenario paper --seed 1 --output $(OUT)/paper.log --truth $(OUT)/paper_truth.csv
+	$(BIN)/rtrate replay $(OUT)/paper.log --output $(OUT)/paper_rtrate.log --csv $(OUT)/paper_rtrate.csv
+	$(BIN)/rtrate evaluate $(OUT)/paper_rtrate.csv $(OUT)/paper_truth.csv
+	$(BIN)/rtrate plot $(OUT)/paper_rtrate.csv $(OUT)/paper_truth.csv --output $(OUT)/paper.png
 
 lint: $(STAMP)
 	$(BIN)/python -m ruff check rtrate tests bench || true
