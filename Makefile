@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 
-.PHONY: test demo lint bench clean
+.PHONY: test test-vcan demo lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +17,11 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Real SocketCAN (vcan) tests: on the host if its kernel has CAN, else inside a throwaway
+# qemu VM (tools/vcan-vm; kernel and initramfs cached under .cache/vcan-vm).
+test-vcan: $(STAMP)
+	tools/vcan-vm -- $(abspath $(BIN)/python) -m pytest tests/vcan -q -p no:cacheprovider
 
 demo: $(STAMP)
 	@mkdir -p $(OUT)
