@@ -106,7 +106,7 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _optional_commands() -> list[Callable[[argparse._SubParsersAction], None]]:  # type: ignore[type-arg]
+def _optional_commands() -> list[Callable[[argparse._SubParsersAction], None]]:
     """Commands implemented in their own modules (simulator, daemon, tools)."""
     from rtrate import commands
 

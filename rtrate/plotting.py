@@ -69,7 +69,7 @@ def plot_comparison(replay_csv: Path, truth_csv: Path, out_png: Path, title: str
     tt = truth.t_s - t0
     te = rep["t"] - t0
     fd = finite_difference_kpa_s(rep["t"], rep["p_b"])
-    err = rep["rate"] - np.interp(rep["t"], truth.t_s, truth.dpb_dt_pa_s) / 1e3
+    rate_err = rep["rate"] - np.interp(rep["t"], truth.t_s, truth.dpb_dt_pa_s) / 1e3
 
     fig, axes = plt.subplots(3, 1, figsize=(9.0, 8.5), sharex=True,
                              gridspec_kw={"height_ratios": [3, 1.4, 1.4]})
@@ -85,8 +85,8 @@ def plot_comparison(replay_csv: Path, truth_csv: Path, out_png: Path, title: str
                  f"({acc.rms_masked_pct:.2f} % masked), p99 {acc.p99_pct:.2f} % of peak")
     ax.grid(alpha=0.3)
     ax = axes[1]
-    ax.plot(te, err, color="tab:red", lw=0.8)
-    lim = max(0.1 * acc.peak_rate_kpa_s, float(np.nanpercentile(np.abs(err), 99.5)) * 1.2)
+    ax.plot(te, rate_err, color="tab:red", lw=0.8)
+    lim = max(0.1 * acc.peak_rate_kpa_s, float(np.nanpercentile(np.abs(rate_err), 99.5)) * 1.2)
     ax.set_ylim(-lim, lim)
     ax.set_ylabel("error / kPa/s")
     ax.grid(alpha=0.3)
