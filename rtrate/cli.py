@@ -69,6 +69,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         csv_path=Path(args.csv) if args.csv else None,
         strict=args.strict,
         progress=None if args.quiet else progress_stream(),
+        start_s=args.start,
     )
     if not args.quiet:
         print(summary.format())
@@ -99,6 +100,8 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", metavar="OUT.csv", help="CSV of the estimates")
     p.add_argument("--strict", action="store_true", help="fail on the first malformed line")
     p.add_argument("--quiet", action="store_true", help="no summary, no progress bar")
+    p.add_argument("--start", type=float, metavar="T_S",
+                   help="start the output clock at T_S (the daemon logs its own; default: first frame)")
     p.set_defaults(func=cmd_replay)
 
     for register in _optional_commands():

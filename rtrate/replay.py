@@ -66,21 +66,29 @@ def replay(
     csv_path: Path | None = None,
     strict: bool = False,
     progress: TextIO | None = None,
+    start_s: float | None = None,
 ) -> ReplaySummary:
     """Run ``config``'s pipeline over a log; write the frames rtrate would send and a CSV.
 
-    Raises LogFormatError on the first malformed line when ``strict``.
+    Only the configured sensor ids (and error frames) reach the pipeline, as the live
+    daemon's kernel filters let only those through; ``start_s`` starts the output clock
+    as the daemon's start did (default: the first frame's timestamp). Raises
+    LogFormatError on the first malformed line when ``strict``.
     """
     pipeline = Pipeline(config)
+    sensor_ids = frozenset(
+        pipeline.decoder.decoder(q).layout.frame_id for q in pipeline.decoder.quantities
+    )
     summary = ReplaySummary(str(input_path), pipeline.estimator.name)
-    rate_id = pipeline.rate_frame_id
     writer = CandumpWriter(output) if output else None
     csv = csv_path.open("w", encoding="ascii", newline="\n") if csv_path else None
     try:
         if csv:
             csv.write(CSV_HEADER)
-        with LogReader(input_path) as reader:
+        with LogReader(input_path, id_filter=sensor_ids) as reader:
             meter = _Progress(progress, reader.total_bytes) if progress else None
+            if start_s is not None:
+                _write(pipeline.start(start_s), writer, csv, pipeline, summary)
             for n, item in enumerate(reader):
                 if isinstance(item, CanFrame):
                     out = pipeline.process(item)
@@ -97,20 +105,13 @@ def replay(
                     continue
                 else:  # pragma: no cover - LogItem is closed
                     continue
-                for frame in out:
-                    if writer:
-                        writer.write(frame)
-                    if frame.arbitration_id == rate_id:
-                        if csv:
-                            csv.write(pipeline.csv_row(frame))
-                    else:
-                        summary.diag_frames += 1
+                _write(out, writer, csv, pipeline, summary)
                 if meter and n % 4096 == 0:
                     meter.update(reader.bytes_read)
             if meter:
                 meter.finish()
             stats = reader.stats
-        summary.frames_read = stats.frames
+        summary.frames_read = stats.frames + stats.skipped_by_filter
     finally:
         if writer:
             writer.stop()
@@ -129,6 +130,21 @@ def replay(
         s.name: pipeline.outputs_by_status[s] for s in RateStatus if pipeline.outputs_by_status[s]
     }
     return summary
+
+
+def _write(
+    out: list[CanFrame], writer: CandumpWriter | None, csv: TextIO | None,
+    pipeline: Pipeline, summary: ReplaySummary,
+) -> None:
+    rate_id = pipeline.rate_frame_id
+    for frame in out:
+        if writer:
+            writer.write(frame)
+        if frame.arbitration_id == rate_id:
+            if csv:
+                csv.write(pipeline.csv_row(frame))
+        else:
+            summary.diag_frames += 1
 
 
 class _Progress:

@@ -159,3 +159,26 @@ def test_format_of_output_lines_is_candump(tmp_path: Path) -> None:
     replay(log, CONFIG, output=out)
     first = out.read_text().splitlines()[0]
     assert first == format_candump_line(CanFrame(T0, 0x0CFF6090, bytes.fromhex(first.split("#")[1]), True, "can0"))
+
+
+def test_start_option_starts_the_output_clock_like_the_daemon(tmp_path: Path) -> None:
+    log = ramp_log(tmp_path / "in.log", 0.01)
+    csv = tmp_path / "o.csv"
+    replay(log, CONFIG, csv_path=csv, start_s=T0 - 0.025)
+    rows = [r.split(",") for r in csv.read_text().splitlines()[1:]]
+    initialising = [float(r[0]) for r in rows if r[-1] == "INITIALISING"]
+    # keep-alives every 10 ms from the daemon's start until the first pair
+    assert initialising == pytest.approx([T0 - 0.025, T0 - 0.015, T0 - 0.005])
+    assert rows[len(initialising)][-1] == "VALID"
+
+
+def test_frames_of_other_ids_are_skipped_before_the_pipeline(tmp_path: Path) -> None:
+    log = ramp_log(tmp_path / "in.log", 0.02)
+    text = log.read_text()
+    noisy = tmp_path / "noisy.log"
+    noisy.write_text(text.replace("\n", "\n(1700000000.000000) can0 18FEF100#FFFFFFFFFFFFFFFF\n", 5))
+    out_a, out_b = tmp_path / "a.log", tmp_path / "b.log"
+    replay(log, CONFIG, output=out_a)
+    summary = replay(noisy, CONFIG, output=out_b)
+    assert summary.frames_read == 40 + 5 and summary.sensor_frames == 40
+    assert out_a.read_bytes() == out_b.read_bytes()
