@@ -36,7 +36,7 @@ def sensor_frames(count: int) -> list[CanFrame]:
     k = 0
     while len(frames) < count:
         # whole repetitions only, so that alive counters stay consistent across the seam
-        frames.extend(replace(f, timestamp_s=f.timestamp_s + k * span) for f in base)
+        frames.extend(f._replace(timestamp_s=f.timestamp_s + k * span) for f in base)
         k += 1
     return frames[:count]
 

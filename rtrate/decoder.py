@@ -15,11 +15,17 @@ For a frame of a configured input the first rule that applies gives the verdict:
 :class:`FrameDecoder` looks the identifier up in a dict; CAN error frames give
 ``error_frame`` whatever their identifier, frames of other identifiers ``ignored``.
 Decoding never raises: any payload of any length gets a verdict.
+
+Per frame, :attr:`SensorDecoder.decode_data` runs a path compiled at start-up for the
+matrix's layout (E2E, the value unsigned Intel in bytes 0-1, the alive counter in the low
+nibble of byte 6; table-driven CRC); any frame it cannot accept as plainly valid, and every
+frame of another layout, goes to the general path, which applies the rules above in order.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+import struct
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from enum import Enum
 
@@ -32,7 +38,7 @@ from rtrate.codec import (
     check_crc_signal,
     si_conversion,
 )
-from rtrate.e2e import AliveCounterChecker, CounterVerdict, e2e_crc
+from rtrate.e2e import E2E_FIELDS, CounterVerdict, counter_verdict, crc_tables, e2e_crc
 from rtrate.errors import DbcError
 from rtrate.frames import CanFrame
 from rtrate.samples import Quantity, Sample
@@ -62,6 +68,8 @@ class Verdict(Enum):
 
 
 _NOT_REJECTIONS = frozenset({Verdict.VALID, Verdict.IGNORED, Verdict.ERROR_FRAME})
+_VERDICTS = tuple(Verdict)
+_INDEX = {verdict: i for i, verdict in enumerate(_VERDICTS)}  # counts are kept in lists
 
 _COUNTER_VERDICTS = {
     CounterVerdict.COUNTER_REPEATED: Verdict.COUNTER_REPEATED,
@@ -88,28 +96,14 @@ class SensorDecoder:
     """Turns the frames of one input message into samples of one quantity (Pa or K)."""
 
     __slots__ = (
-        "_checker",
-        "_counter",
-        "_counter_shift",
-        "_counts",
-        "_data_id",
-        "_e2e",
-        "_intel",
-        "_length",
-        "_offset",
-        "_raw_max",
-        "_raw_min",
-        "_reserved_from",
-        "_results",
-        "_scale",
-        "_sign_bit",
-        "_top_shift",
-        "_value",
-        "_value_mask",
-        "_value_shift",
-        "layout",
-        "quantity",
+        "_counter", "_counter_shift", "_data_id", "_e2e", "_expected", "_intel", "_last_rejection",
+        "_length", "_lost", "_offset", "_raw_max", "_raw_min", "_rejected", "_reserved_from",
+        "_results", "_scale", "_sign_bit", "_top_shift", "_valid", "_value", "_value_mask",
+        "_value_shift", "decode_data", "layout", "quantity",
     )
+
+    decode_data: Callable[[bytes], float | None]
+    """:meth:`decode_value` for the payload of a classic data frame (no remote or FD frame)."""
 
     def __init__(
         self,
@@ -151,7 +145,8 @@ class SensorDecoder:
         self._value = value
         self._e2e = bool(e2e_enabled)
         self._data_id = data_id
-        self._checker = AliveCounterChecker()
+        self._expected = -1  # the alive counter that is valid without loss; -1: accept any
+        self._lost = 0
         reserved = value.reserved_from
         self._reserved_from = (1 << 64) if reserved is None else reserved  # never reached
         self._value_shift = value.start_bit
@@ -165,8 +160,11 @@ class SensorDecoder:
         self._top_shift = max(value.length - 8, 0)
         self._raw_min = value.raw_min
         self._raw_max = value.raw_max
-        self._counts: dict[Verdict, int] = dict.fromkeys(Verdict, 0)
-        self._results = {v: DecodeResult(v, None, quantity) for v in Verdict}
+        self._valid = 0
+        self._rejected = [0] * len(_VERDICTS)  # frames per verdict index, rejections only
+        self._last_rejection = _INDEX[Verdict.IGNORED]
+        self._results = tuple(DecodeResult(v, None, quantity) for v in _VERDICTS)
+        self.decode_data = self._compile()
 
     @property
     def key(self) -> int:
@@ -176,28 +174,44 @@ class SensorDecoder:
     @property
     def lost_frames(self) -> int:
         """Frames counted lost from alive-counter gaps since construction."""
-        return self._checker.lost_frames
+        return self._lost
 
     @property
     def counts(self) -> Mapping[Verdict, int]:
         """Frames of this input per verdict since construction (a copy)."""
-        return dict(self._counts)
+        counts = dict(zip(_VERDICTS, self._rejected))
+        counts[Verdict.VALID] = self._valid
+        return counts
 
     def reset_counter(self) -> None:
         """Accept the next frame whatever its counter (after start or an input timeout)."""
-        self._checker.reset()
+        self._expected = -1
 
-    def _reject(self, verdict: Verdict) -> DecodeResult:
-        self._counts[verdict] += 1
-        return self._results[verdict]
-
-    def decode(self, frame: CanFrame) -> DecodeResult:
-        """Verdict, and the sample when valid, for one frame of this input (never raises)."""
+    def decode_value(self, frame: CanFrame) -> float | None:
+        """The value (Pa or K) of a valid frame of this input, else None; counts the verdict."""
         if frame.is_remote_frame:
             return self._reject(Verdict.REMOTE_FRAME)
         if frame.is_fd:
             return self._reject(Verdict.FD_FRAME)
-        data = frame.data
+        return self.decode_data(frame.data)
+
+    def decode(self, frame: CanFrame) -> DecodeResult:
+        """Verdict, and the sample when valid, for one frame of this input (never raises)."""
+        value = self.decode_value(frame)
+        if value is None:
+            return self._results[self._last_rejection]
+        quantity = self.quantity
+        return DecodeResult(Verdict.VALID, Sample(quantity, frame.timestamp_s, value), quantity)
+
+    def _reject(self, verdict: Verdict) -> float | None:
+        """Count a rejection; None, the value of a rejected frame."""
+        index = _INDEX[verdict]
+        self._rejected[index] += 1
+        self._last_rejection = index
+        return None
+
+    def _decode_general(self, data: bytes) -> float | None:
+        """The verdict rules 2 to 7 of the module docstring, in order, for any payload."""
         if len(data) != self._length:
             return self._reject(Verdict.BAD_LENGTH)
         intel = self._intel  # then one little-endian word holds the counter and the value
@@ -210,7 +224,10 @@ class SensorDecoder:
                 if intel
                 else self._counter.raw(data)  # type: ignore[union-attr]
             )
-            checked = self._checker.check(counter)
+            last = None if self._expected < 0 else (self._expected - 1) & 0x0F
+            checked, lost = counter_verdict(last, counter)
+            self._expected = (counter + 1) & 0x0F  # resynchronise on any CRC-valid frame
+            self._lost += lost
             if checked is not CounterVerdict.VALID:
                 return self._reject(_COUNTER_VERDICTS[checked])
         # raw bits (two's complement for a signed signal, sign applied after the J1939 check)
@@ -226,16 +243,55 @@ class SensorDecoder:
             raw -= self._value_mask + 1
         if raw < self._raw_min or raw > self._raw_max:
             return self._reject(Verdict.OUT_OF_RANGE)
-        self._counts[Verdict.VALID] += 1
-        quantity = self.quantity
-        sample = Sample(quantity, frame.timestamp_s, raw * self._scale + self._offset)
-        return DecodeResult(Verdict.VALID, sample, quantity)
+        self._valid += 1
+        return raw * self._scale + self._offset
+
+    def _compile(self) -> Callable[[bytes], float | None]:
+        """The per-payload path for the matrix's layout (see the module doc), else general."""
+        general = self._decode_general
+        value, counter = self._value, self._counter
+        if (
+            not self._e2e
+            or not self._intel
+            or self._sign_bit
+            or (value.start_bit, value.length) != (0, 16)  # the value is bytes 0-1
+            or counter is None
+            or counter.start_bit != 48  # the alive counter in the low nibble of byte 6
+        ):
+            return general
+        unpack = E2E_FIELDS.unpack
+        low, mid, high, tail = crc_tables(self._data_id)
+        # raw values that are valid outright: inside the DBC range and below the J1939 range
+        raw_lo, raw_hi = self._raw_min, min(self._raw_max, self._reserved_from - 1)
+        scale, offset = self._scale, self._offset
+
+        def decode_data(data: bytes) -> float | None:
+            try:
+                bytes01, bytes23, bytes45, byte6, crc = unpack(data)
+            except struct.error:  # not 8 bytes
+                return general(data)
+            # CRC of bytes 0..6 (rtrate.e2e.CrcTables); bytes 2..5 are usually zero
+            if bytes23 or bytes45:
+                crc ^= mid[bytes23] ^ high[bytes45]
+            # a CRC error, or the first frame, a gap, a repeat or a jump of the alive counter
+            # (or unused bits set in byte 6): the general path gives the verdict
+            if low[bytes01] ^ tail[byte6] != crc or byte6 != self._expected:
+                return general(data)
+            if not raw_lo <= bytes01 <= raw_hi:
+                return general(data)
+            self._expected = (byte6 + 1) & 0x0F
+            self._valid += 1
+            # si = raw * scale + offset
+            return bytes01 * scale + offset
+
+        return decode_data
 
 
 class FrameDecoder:
     """Dispatches frames by identifier to the input decoders and counts every verdict."""
 
-    __slots__ = ("_by_key", "_by_quantity", "_error_frame", "_ignored", "_other_counts")
+    __slots__ = ("_by_key", "_by_quantity", "_error_frame", "_error_frames", "_ignored",
+                 "_ignored_frames")
 
     def __init__(self, decoders: Iterable[SensorDecoder]) -> None:
         self._by_key: dict[int, SensorDecoder] = {}
@@ -255,18 +311,19 @@ class FrameDecoder:
                 )
             self._by_key[decoder.key] = decoder
             self._by_quantity[decoder.quantity] = decoder
-        self._other_counts = {Verdict.IGNORED: 0, Verdict.ERROR_FRAME: 0}
+        self._ignored_frames = 0
+        self._error_frames = 0
         self._error_frame = DecodeResult(Verdict.ERROR_FRAME)
         self._ignored = DecodeResult(Verdict.IGNORED)
 
     def decode(self, frame: CanFrame) -> DecodeResult:
         """Verdict, and the sample when valid, for one received frame (never raises)."""
         if frame.is_error_frame:
-            self._other_counts[Verdict.ERROR_FRAME] += 1
+            self._error_frames += 1
             return self._error_frame
         decoder = self._by_key.get((frame.arbitration_id << 1) | bool(frame.is_extended_id))
         if decoder is None:
-            self._other_counts[Verdict.IGNORED] += 1
+            self._ignored_frames += 1
             return self._ignored
         return decoder.decode(frame)
 
@@ -298,23 +355,39 @@ class FrameDecoder:
         for decoder in self._by_quantity.values():
             for verdict, count in decoder.counts.items():
                 total[verdict] += count
-        total.update(self._other_counts)
+        total[Verdict.IGNORED] = self._ignored_frames
+        total[Verdict.ERROR_FRAME] = self._error_frames
         return total
 
     @property
     def accepted_frames(self) -> int:
         """Input frames that gave a valid sample."""
-        return sum(d.counts[Verdict.VALID] for d in self._by_quantity.values())
+        return sum([d._valid for d in self._by_quantity.values()])
 
     @property
     def rejected_frames(self) -> int:
         """Input frames that gave no sample, for any reason (DIAG_RxRejected)."""
-        return sum(n for v, n in self.counts.items() if v.is_rejection)
+        return sum([sum(d._rejected) for d in self._by_quantity.values()])
+
+    @property
+    def input_frames(self) -> int:
+        """Frames of the configured inputs (not error frames), valid or rejected."""
+        return self.accepted_frames + self.rejected_frames
+
+    @property
+    def error_frames(self) -> int:
+        """CAN error frames seen (any identifier)."""
+        return self._error_frames
+
+    @property
+    def ignored_frames(self) -> int:
+        """Frames of identifiers that are no configured input."""
+        return self._ignored_frames
 
     @property
     def lost_frames(self) -> int:
         """Frames counted lost from alive-counter gaps, all inputs."""
-        return sum(d.lost_frames for d in self._by_quantity.values())
+        return sum([d._lost for d in self._by_quantity.values()])
 
     def lost_frames_of(self, quantity: Quantity) -> int:
         """Frames of ``quantity`` counted lost from alive-counter gaps."""

@@ -7,14 +7,22 @@ available") for RATE_Status NOT_AVAILABLE and INITIALISING and 0xFE00 ("error in
 for INVALID_INPUT; RATE_Temperature carries 0xFF when there is no temperature. With E2E
 enabled each frame gets the next alive counter and the CRC of its data ID and bytes 0..6
 in byte 7; with E2E disabled both are 0. Bits no signal uses are 0.
+
+:attr:`BrakeRateEncoder.encode_valid` is the per-frame path for estimates (VALID or
+DEGRADED), compiled at start-up for the matrix's layout (other layouts take the general
+path); it gives the same bytes as :meth:`~BrakeRateEncoder.encode_checked` followed by the
+pipeline's rule that a saturated VALID frame is sent as DEGRADED.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from rtrate.codec import (
+    ByteOrder,
     MessageLayout,
     SignalLayout,
     UnitKind,
@@ -22,14 +30,16 @@ from rtrate.codec import (
     check_crc_signal,
     si_conversion,
 )
-from rtrate.e2e import AliveCounter, e2e_crc
+from rtrate.e2e import E2E_FIELDS, crc_tables
 from rtrate.errors import DbcError
 from rtrate.samples import RateStatus
 
 _KPA_PA = 1e3
+_PAYLOAD_MASK = (1 << 56) - 1  # bytes 0..6
 _ZERO_C_K = 273.15
 _NO_ESTIMATE = frozenset({RateStatus.NOT_AVAILABLE, RateStatus.INITIALISING})
 _MARKER_STATUSES = _NO_ESTIMATE | {RateStatus.INVALID_INPUT}
+_EncodeValid = Callable[[float, float, RateStatus, float], tuple[bytes, RateStatus]]
 
 
 def _marker_raws(signal: SignalLayout, where: str) -> tuple[int, int]:
@@ -89,14 +99,15 @@ def _scaled(
 class _E2EStamp:
     """Alive counter and CRC of one output message (or zeros when E2E is disabled)."""
 
-    __slots__ = ("_counter", "_counter_signal", "_data_id", "_enabled", "_length")
+    __slots__ = ("_counter_shift", "_crc", "_length", "counter_signal", "data_id", "enabled",
+                 "next_counter")
 
     def __init__(
         self, layout: MessageLayout, prefix: str, data_id: int, enabled: bool, counter_start: int
     ) -> None:
         where = f"message {layout.name}"
-        self._counter_signal = layout.signal(f"{prefix}_Counter")
-        check_alive_counter_signal(self._counter_signal, where)
+        self.counter_signal = layout.signal(f"{prefix}_Counter")
+        check_alive_counter_signal(self.counter_signal, where)
         check_crc_signal(layout, layout.signal(f"{prefix}_CRC"), where)
         if isinstance(data_id, bool) or not isinstance(data_id, int) or not 0 <= data_id <= 0xFFFF:
             raise ValueError(f"{where}: E2E data ID {data_id!r}; expected 0 to 0xFFFF")
@@ -104,42 +115,45 @@ class _E2EStamp:
             0 <= counter_start <= 15
         ):
             raise ValueError(f"{where}: counter start {counter_start!r}; expected 0 to 15")
-        self._enabled = bool(enabled)
-        self._data_id = data_id
-        self._counter = AliveCounter()
-        for _ in range(counter_start):
-            self._counter.next()
-        self._length = layout.length
+        self.enabled = bool(enabled)
+        self.data_id = data_id
+        self.next_counter = counter_start  # the alive counter of the next frame (sender side)
+        self._length = layout.length  # 8 (check_crc_signal)
+        self._crc = crc_tables(data_id)
+        intel = self.counter_signal.byte_order is ByteOrder.LITTLE_ENDIAN
+        self._counter_shift = self.counter_signal.start_bit if intel else None  # pack is a shift
 
     def stamp(self, word: int) -> bytes:
         """Payload of ``word`` (little-endian frame integer) with the next counter and the CRC."""
-        if not self._enabled:
+        if not self.enabled:
             return word.to_bytes(self._length, "little")
-        return self.restamp(word | self._counter_signal.pack(self._counter.next()))
+        counter = self.next_counter
+        self.next_counter = (counter + 1) & 0x0F
+        shift = self._counter_shift
+        return self.restamp(word | (self.counter_signal.pack(counter) if shift is None
+                                    else counter << shift))
 
     def restamp(self, word: int) -> bytes:
         """Payload of ``word`` (counter already in it) with its CRC in byte 7."""
-        if not self._enabled:
+        if not self.enabled:
             return word.to_bytes(self._length, "little")
-        payload = (word & ((1 << 56) - 1)).to_bytes(self._length, "little")
-        return payload[:7] + bytes((e2e_crc(self._data_id, payload),))
+        low, mid, high, tail = self._crc
+        # CRC of bytes 0..6 (rtrate.e2e.CrcTables) into byte 7
+        crc = (low[word & 0xFFFF] ^ mid[(word >> 16) & 0xFFFF] ^ high[(word >> 32) & 0xFFFF]
+               ^ tail[(word >> 48) & 0xFF])
+        return ((word & _PAYLOAD_MASK) | crc << 56).to_bytes(8, "little")
 
 
 class BrakeRateEncoder:
     """Encodes BRAKE_RATE: rate in kPa/s, pressure in kPa, temperature in °C (see module doc)."""
 
     __slots__ = (
-        "_e2e",
-        "_pressure",
-        "_pressure_markers",
-        "_rate",
-        "_rate_markers",
-        "_status",
-        "_temp_na",
-        "_temperature",
-        "_value_mask",
-        "layout",
+        "_e2e", "_pressure", "_pressure_markers", "_rate", "_rate_markers", "_status", "_temp_na",
+        "_temperature", "_value_mask", "encode_valid", "layout",
     )
+
+    encode_valid: _EncodeValid
+    """(payload, status sent) of an estimate (kPa/s, kPa, VALID or DEGRADED, °C); see below."""
 
     def __init__(
         self, layout: MessageLayout, data_id: int, e2e_enabled: bool, counter_start: int = 0
@@ -163,6 +177,7 @@ class BrakeRateEncoder:
         ) | self._status.pack((1 << self._status.length) - 1)
         self._e2e = _E2EStamp(layout, "RATE", data_id, e2e_enabled, counter_start)
         self.layout = layout
+        self.encode_valid = self._compile_valid()
 
     def encode(
         self,
@@ -242,6 +257,80 @@ class BrakeRateEncoder:
         return self._e2e.restamp(word)
 
 
+    def _encode_valid_general(
+        self, rate_kpa_s: float, pressure_kpa: float, status: RateStatus, temperature_c: float
+    ) -> tuple[bytes, RateStatus]:
+        """:attr:`encode_valid` for any layout, by way of :meth:`encode_checked`."""
+        data, saturated = self.encode_checked(rate_kpa_s, pressure_kpa, status, temperature_c)
+        if saturated and status is RateStatus.VALID:
+            status = RateStatus.DEGRADED
+            data = self.reencode_status(data, status)
+        return data, status
+
+    def _compile_valid(self) -> _EncodeValid:
+        """:attr:`encode_valid`: compiled for the matrix's layout, else the general path.
+
+        It encodes an estimate (rate kPa/s, pressure kPa, VALID or DEGRADED, temperature °C),
+        advances the alive counter and sends a VALID frame with a saturated value DEGRADED.
+        For a value that is not finite, or overflows once scaled, it raises ValueError or
+        OverflowError before any change. The matrix's layout (CAN-MATRIX.md), E2E enabled:
+        Intel unsigned RATE_DpDt in bytes 0-1, RATE_Pressure in bytes 2-3, RATE_Temperature
+        in byte 5, RATE_Status from bit 32 and the alive counter from bit 48.
+        """
+        rate, pressure, temperature = self._rate, self._pressure, self._temperature
+        stamp = self._e2e
+        places = (  # (signal, start bit, length; None: up to 8 bits)
+            (rate.signal, 0, 16), (pressure.signal, 16, 16), (temperature.signal, 40, 8),
+            (self._status, 32, None), (stamp.counter_signal, 48, None),
+        )
+        if not stamp.enabled or self.layout.length != 8 or not all(
+            sig.byte_order is ByteOrder.LITTLE_ENDIAN and not sig.is_signed
+            and sig.start_bit == start and (sig.length == length if length else sig.length <= 8)
+            for sig, start, length in places
+        ):
+            return self._encode_valid_general
+        floor, pack = math.floor, E2E_FIELDS.pack
+        rate_gain, rate_bias, rate_lo, rate_hi = rate.gain, rate.bias, rate.raw_lo, rate.raw_hi
+        p_gain, p_bias, p_lo, p_hi = pressure.gain, pressure.bias, pressure.raw_lo, pressure.raw_hi
+        t_gain, t_bias = temperature.gain, temperature.bias
+        t_lo, t_hi = temperature.raw_lo, temperature.raw_hi
+        valid, degraded = RateStatus.VALID, RateStatus.DEGRADED
+        low, mid, high, tail = crc_tables(stamp.data_id)
+        # the last temperature encoded (°C), its bits in bytes 4-5, whether it was saturated
+        last_c, last_bits, last_clipped = math.nan, 0, False
+
+        def encode_valid(
+            rate_kpa_s: float, pressure_kpa: float, status: RateStatus, temperature_c: float
+        ) -> tuple[bytes, RateStatus]:
+            nonlocal last_c, last_bits, last_clipped
+            # raw = floor(value * gain + bias + 0.5), saturated into [raw_lo, raw_hi]
+            rate_raw = floor(rate_kpa_s * rate_gain + rate_bias + 0.5)
+            pressure_raw = floor(pressure_kpa * p_gain + p_bias + 0.5)
+            if temperature_c != last_c:  # usually it is constant
+                temperature_raw = floor(temperature_c * t_gain + t_bias + 0.5)
+                last_clipped = not t_lo <= temperature_raw <= t_hi
+                if last_clipped:
+                    temperature_raw = t_lo if temperature_raw < t_lo else t_hi
+                last_c, last_bits = temperature_c, temperature_raw << 8
+            if last_clipped or not (
+                rate_lo <= rate_raw <= rate_hi and p_lo <= pressure_raw <= p_hi
+            ):
+                if not rate_lo <= rate_raw <= rate_hi:
+                    rate_raw = rate_lo if rate_raw < rate_lo else rate_hi
+                if not p_lo <= pressure_raw <= p_hi:
+                    pressure_raw = p_lo if pressure_raw < p_lo else p_hi
+                if status is valid:
+                    status = degraded  # a saturated value is not VALID
+            bytes45 = status | last_bits
+            counter = stamp.next_counter
+            stamp.next_counter = (counter + 1) & 0x0F
+            # CRC of bytes 0..6 (rtrate.e2e.CrcTables) into byte 7
+            crc = low[rate_raw] ^ mid[pressure_raw] ^ high[bytes45] ^ tail[counter]
+            return pack(rate_raw, pressure_raw, bytes45, counter, crc), status
+
+        return encode_valid
+
+
 def _rate_status(status: RateStatus) -> RateStatus:
     """``status`` as a RateStatus; ValueError naming the allowed values otherwise."""
     try:
@@ -251,8 +340,7 @@ def _rate_status(status: RateStatus) -> RateStatus:
         raise ValueError(f"RATE_Status {status!r}; expected one of {allowed}") from None
 
 
-@dataclass(frozen=True, slots=True)
-class DiagSnapshot:
+class DiagSnapshot(NamedTuple):
     """What one RTRATE_DIAG cycle reports (SI units; counters are running totals)."""
 
     estimator_kind: int
@@ -291,7 +379,9 @@ _DIAG_PAGES: tuple[tuple[int, tuple[tuple[str, str, str | UnitKind], ...]], ...]
 )
 
 
-_DiagField = tuple[str, str | UnitKind, SignalLayout | _Scaled]  # field, kind, compiled signal
+# DiagSnapshot field index, kind, the scaling of a physical field, the signal, its start bit
+# when Intel unsigned (raw << start is then its pack: every raw value below fits), its name
+_DiagField = tuple[int, str | UnitKind, _Scaled | None, SignalLayout, int | None, str]
 
 
 class DiagEncoder:
@@ -317,11 +407,12 @@ class DiagEncoder:
                 if signal.multiplexer_ids is None or page not in signal.multiplexer_ids:
                     raise DbcError(f"{where}: signal {signal_name} is not on DIAG_Page {page} "
                                    f"(multiplexer ids {signal.multiplexer_ids}); expected m{page}")
-                if isinstance(kind, UnitKind):
-                    spec: SignalLayout | _Scaled = _scaled(signal, kind, 1.0, 0.0, where)
-                else:
-                    spec = signal
-                compiled.append((field_name, kind, spec))
+                scaled = (_scaled(signal, kind, 1.0, 0.0, where)
+                          if isinstance(kind, UnitKind) else None)
+                shifts = signal.byte_order is ByteOrder.LITTLE_ENDIAN and not signal.is_signed
+                index = DiagSnapshot._fields.index(field_name)
+                compiled.append((index, kind, scaled, signal, signal.start_bit if shifts else None,
+                                 f"DiagSnapshot.{field_name}"))
             pages.append((page_signal.pack(page), tuple(compiled)))
         self._pages = tuple(pages)
         self._e2e = _E2EStamp(layout, "DIAG", data_id, e2e_enabled, 0)
@@ -336,27 +427,29 @@ class DiagEncoder:
     def _page_word(base: int, fields: tuple[_DiagField, ...], snapshot: DiagSnapshot) -> int:
         """Little-endian frame integer of one page (page number and its fields)."""
         word = base
-        for field_name, kind, spec in fields:
-            value = getattr(snapshot, field_name)
-            if isinstance(spec, _Scaled):
-                signal = spec.signal
-                if isinstance(value, float) and not math.isfinite(value):
+        for index, kind, scaled, signal, start, what in fields:
+            value = snapshot[index]
+            if scaled is not None:
+                if type(value) is float and value - value == 0.0:  # finite: _Scaled.raw, inline
+                    raw = math.floor(value * scaled.gain + scaled.bias + 0.5)
+                    raw = scaled.raw_lo if raw < scaled.raw_lo else min(raw, scaled.raw_hi)
+                elif isinstance(value, float) and not math.isfinite(value):
                     raw = (1 << signal.length) - 1  # J1939 "not available"
                 else:
-                    raw = spec.raw(value, f"DiagSnapshot.{field_name}")[0]
+                    raw = scaled.raw(value, what)[0]
+            elif type(value) is int and kind == _COUNTER and value >= 0:
+                raw = value % (signal.raw_max + 1)
             else:
-                signal = spec
                 if isinstance(value, bool) or not isinstance(value, int):
-                    raise TypeError(f"DiagSnapshot.{field_name} is {value!r}; expected an int")
+                    raise TypeError(f"{what} is {value!r}; expected an int")
                 if kind == _COUNTER:
                     if value < 0:
-                        raise ValueError(f"DiagSnapshot.{field_name} is {value}; expected a "
-                                         "count of 0 or more")
+                        raise ValueError(f"{what} is {value}; expected a count of 0 or more")
                     raw = value % (signal.raw_max + 1)
                 elif not signal.raw_min <= value <= signal.raw_max:
-                    raise ValueError(f"DiagSnapshot.{field_name} is {value}; expected "
+                    raise ValueError(f"{what} is {value}; expected "
                                      f"{signal.raw_min} to {signal.raw_max} ({signal.name})")
                 else:
                     raw = value
-            word |= signal.pack(raw)
+            word |= signal.pack(raw) if start is None else raw << start
         return word

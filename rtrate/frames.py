@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 
-@dataclass(frozen=True, slots=True)
-class CanFrame:
-    """One CAN frame as received or sent.
+class CanFrame(NamedTuple):
+    """One CAN frame as received or sent (immutable; ``_replace`` makes a changed copy).
 
     ``timestamp_s`` is the receive timestamp (seconds, the log's or the kernel's clock);
     ``arbitration_id`` is the bare identifier (no DBC bit 31); ``data`` holds the payload.
+    A named tuple rather than a frozen dataclass: one is built per output frame, and a
+    tuple is built several times faster.
     """
 
     timestamp_s: float

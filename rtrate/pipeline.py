@@ -6,23 +6,29 @@
 No I/O and no clock: time comes from the frames' timestamps (and from ``advance(t)``,
 which the daemon calls with the receive clock between frames), so the same frames give
 the same output frames, bit for bit, live and in replay.
+
+Per frame the steps hand each other floats, not objects: an input's compiled
+``decode_data`` gives the value, the pairer holds the PI value, an estimator with
+``update_values`` returns the Estimate's fields and ``encode_valid`` packs them; Sample,
+Measurement and Estimate are built only when asked for (other estimators get
+``update(Measurement)``). Clock work is skipped while ``_last_t <= t < _t_safe``.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from cantools.database.can import Database
 
 from rtrate.codec import MessageLayout, compile_message, load_dbc
 from rtrate.config import Config, InputConfig
-from rtrate.errors import ConfigError, DbcError
-from rtrate.decoder import FrameDecoder, SensorDecoder, Verdict
+from rtrate.decoder import FrameDecoder, SensorDecoder
 from rtrate.encoder import BrakeRateEncoder, DiagEncoder, DiagSnapshot
+from rtrate.errors import ConfigError, DbcError
 from rtrate.estimators import make_estimator
-from rtrate.estimators.base import ESTIMATOR_CODES, Estimator
+from rtrate.estimators.base import ESTIMATOR_CODES, EstimateValues, Estimator
 from rtrate.frames import CanFrame
 from rtrate.pairing import Pairer
 from rtrate.samples import (
@@ -41,8 +47,12 @@ _STATUS_OF_HEALTH = {
     Health.DEGRADED: RateStatus.DEGRADED,
     Health.INITIALISING: RateStatus.INITIALISING,
 }
+# bound once: an enum attribute lookup is slow
+_OK, _VALID, _INITIALISING = Health.OK, RateStatus.VALID, RateStatus.INITIALISING
+_P_I, _P_D, _THETA_I = Quantity.P_I, Quantity.P_D, Quantity.THETA_I
 _KPA = 1e-3
 _ZERO_C_K = 273.15
+_new_tuple = tuple.__new__  # CanFrame(...) without the keyword-default handling
 
 
 @dataclass(slots=True)
@@ -77,6 +87,7 @@ class Pipeline:
         self._diag_ext = diag_layout.is_extended
         self.rate_encoder = BrakeRateEncoder(rate_layout, can.brake_rate.data_id, can.brake_rate.e2e)
         self.diag_encoder = DiagEncoder(diag_layout, can.diag.data_id, can.diag.e2e)
+        self._encode_valid = self.rate_encoder.encode_valid
         timing = config.timing
         self.pairer = Pairer(timing.max_skew_s, timing.temperature_stale_s)
         self._stale_s = timing.stale_timeout_s
@@ -87,20 +98,39 @@ class Pipeline:
         self._min_p_i_pa = config.estimator.isothermal.min_p_i_pa
         self._channel = can.channel
         self._estimator_code = ESTIMATOR_CODES.get(self.estimator.name, 15)
-        self.counters = PipelineCounters()
-        self.outputs_by_status: Counter[RateStatus] = Counter()
-        self.last_estimate: Estimate | None = None
-        self.last_measurement: Measurement | None = None
-        self.last_data_frame: CanFrame | None = None  # the BRAKE_RATE frame last_measurement caused
+        self._update_values = getattr(self.estimator, "update_values", None)
+        # the totals that are not derived from the decoder's and the pairer's counts
+        self._counters = PipelineCounters()
+        self._status_counts = [0] * 16  # BRAKE_RATE frames per RATE_Status value
+        self._pair_values: tuple[float, float, float, float | None, float | None] | None = None
+        self._estimate_values: EstimateValues | Estimate | None = None
+        self.last_data_frame: CanFrame | None = None  # the BRAKE_RATE frame of the last pair
         self._rate_layout = rate_layout
-        self.last_status = RateStatus.INITIALISING
+        self._last_status = RateStatus.INITIALISING
         self._started = False
         self._last_t = 0.0
         self._last_pair_t: float | None = None  # None: no valid pair since start/reset
         self._next_keepalive_t = 0.0
         self._next_diag_t = 0.0
+        # Frames with _last_t <= t < _t_safe need no clock work: _t_safe is the earliest
+        # periodic output and at most _jump_bound, below which t - _last_t <= timestamp_jump_s.
+        self._t_safe = -math.inf
+        self._jump_bound = -math.inf
+        self._t_limit = -math.inf  # min(_next_diag_t, _jump_bound)
         self._sticky_bits = 0
         self._idle_status = RateStatus.INITIALISING  # keep-alive status while no pairs flow
+        inputs = {q: self.decoder.decoder(q) for q in self.decoder.quantities}
+        # arbitration id → input, for 29-bit and for 11-bit identifiers
+        self._ext_inputs: dict[int, Quantity] = {}
+        self._std_inputs: dict[int, Quantity] = {}
+        for quantity, sensor in inputs.items():
+            by_id = self._ext_inputs if sensor.layout.is_extended else self._std_inputs
+            by_id[sensor.layout.frame_id] = quantity
+        self._p_i_value = inputs[_P_I].decode_data
+        self._p_d_value = inputs[_P_D].decode_data
+        theta = inputs.get(_THETA_I)
+        self._has_theta = theta is not None
+        self._theta_value = theta.decode_data if theta is not None else lambda data: None
 
     # -- time -------------------------------------------------------------------------
     def start(self, t_s: float) -> list[CanFrame]:
@@ -121,13 +151,22 @@ class Pipeline:
             keepalive_due = self._keepalive_due()
             due = min(keepalive_due, self._next_diag_t)
             if due > t_s:
-                break
+                self._set_bounds(due)
+                return out
             if keepalive_due <= self._next_diag_t:
                 out.append(self._keepalive(keepalive_due))
             else:
                 out.extend(self._diag_frames(self._next_diag_t))
                 self._next_diag_t += self._diag_s
-        return out
+
+    def _set_bounds(self, due: float) -> None:
+        """``_t_safe`` and its parts, for the earliest periodic output ``due`` and ``_last_t``."""
+        last_t = self._last_t
+        bound = last_t + 0.5 * self._jump_s
+        # t < bound then gives t - last_t <= jump (rounding is monotonic), for any later last_t
+        self._jump_bound = bound if bound - last_t <= self._jump_s else last_t
+        self._t_limit = min(self._next_diag_t, self._jump_bound)
+        self._t_safe = min(due, self._jump_bound)
 
     def _keepalive_due(self) -> float:
         if self._last_pair_t is not None:
@@ -148,63 +187,173 @@ class Pipeline:
         self.pairer.reset()
         self.decoder.reset_counters()
         self.estimator.reset()
-        self.counters.resets += 1
+        self._counters.resets += 1
+
+    def _restart(self, t_s: float) -> list[CanFrame]:
+        """Time jumped (log concatenation, clock step): restart cleanly from ``t_s``."""
+        if self._last_pair_t is not None:
+            self._reset_inputs()
+        self._idle_status = RateStatus.INITIALISING
+        return self.start(t_s)
+
+    def _note_pair(self, t_s: float) -> None:
+        """Inputs are fresh at ``t_s``: the next keep-alive is due when they go stale."""
+        self._last_pair_t = t_s
+        self._t_safe = min(t_s + self._stale_s, self._t_limit)
+
+    def _clock(self, t: float) -> list[CanFrame]:
+        """The clock checks of a frame at ``t`` outside ``_last_t <= t < _t_safe``."""
+        last_t = self._last_t
+        # Time jumped (log concatenation, clock step): restart cleanly from here. Before the
+        # start that is the same as starting, and 0 <= t <= jump starts by way of advance().
+        if t >= last_t:
+            if t - last_t > self._jump_s:
+                return self._restart(t)
+            self._last_t = t
+        elif t < last_t - self._max_skew_s:
+            return self._restart(t)
+        due = min(self._keepalive_due(), self._next_diag_t)
+        if t >= due or not self._started:
+            return self.advance(t)
+        self._set_bounds(due)
+        return []
 
     # -- frames -----------------------------------------------------------------------
     def process(self, frame: CanFrame) -> list[CanFrame]:
         """Consume one received frame; return the frames to send, in order."""
-        t = frame.timestamp_s
-        counters = self.counters
-        counters.frames += 1
-        if not self._started:
-            out = self.start(t)
-        elif t < self._last_t - self._max_skew_s or t - self._last_t > self._jump_s:
-            # Time jumped (log concatenation, clock step): restart cleanly from here.
-            if self._last_pair_t is not None:
-                self._reset_inputs()
-            self._idle_status = RateStatus.INITIALISING
-            out = self.start(t)
-        else:
-            out = self.advance(t)
-        if t > self._last_t:
+        t, ident, data, extended, _, error_frame, remote_frame, fd_frame = frame
+        if self._last_t <= t < self._t_safe:
             self._last_t = t
-        result = self.decoder.decode(frame)
-        verdict = result.verdict
-        if verdict is Verdict.IGNORED:
+            out: list[CanFrame] = []
+        else:
+            out = self._clock(t)
+        if not (error_frame or remote_frame or fd_frame):
+            quantity = (self._ext_inputs if extended else self._std_inputs).get(ident)
+            if quantity is _P_D:
+                return self._on_p_d(data, t, out)
+            if quantity is _P_I:
+                p_i = self._p_i_value(data)
+                if p_i is not None:
+                    if p_i >= self._min_p_i_pa:
+                        # Pairer.add_p_i(t, p_i), inline
+                        pairer = self.pairer
+                        pairer.p_i_timestamp_s = t
+                        pairer.p_i_pa = p_i
+                    else:
+                        self._counters.implausible += 1
+                return out
+            if quantity is _THETA_I:
+                theta = self._theta_value(data)
+                if theta is not None:
+                    self.pairer.add_theta(t, theta)
+                return out
+        # counted there: an error frame (a bus error), another id, an input's remote/FD frame
+        self.decoder.decode(frame)
+        return out
+
+    def _on_p_d(self, data: bytes, t: float, out: list[CanFrame]) -> list[CanFrame]:
+        p_d = self._p_d_value(data)
+        if p_d is None:
             return out
-        if verdict is Verdict.ERROR_FRAME:
-            counters.bus_errors += 1
+        # Pairer.pair(t), inline: the held PI sample no more than max_skew away
+        pairer = self.pairer
+        p_i_t = pairer.p_i_timestamp_s
+        if p_i_t is None or abs(t - p_i_t) > pairer.max_skew_s:
+            pairer.unpaired += 1
             return out
-        counters.sensor_frames += 1
-        sample = result.sample
-        if sample is None:
-            return out
-        if sample.quantity is Quantity.P_I and not sample.value >= self._min_p_i_pa:
-            counters.implausible += 1
-            return out
-        counters.accepted += 1
-        measurement = self.pairer.add(sample)
-        if measurement is None:
-            if sample.quantity is Quantity.P_D:
-                counters.unpaired += 1
-            return out
-        estimate = self.estimator.update(measurement)
-        self.last_estimate = estimate
-        self.last_measurement = measurement
+        p_i = pairer.p_i_pa
+        theta = pairer.theta_at(t) if self._has_theta else None
+        update_values = self._update_values
+        if update_values is None:
+            estimate = self.estimator.update(Measurement(t, p_i, p_d, theta, p_i_t))
+            self._pair_values = (t, p_i, p_d, theta, p_i_t)
+            return self._publish(t, estimate, out)
+        values = update_values(t, p_i, p_d, theta, p_i_t)
+        self._pair_values = (t, p_i, p_d, theta, p_i_t)
+        self._estimate_values = values
+        _, rate, pressure, temperature, health, _, _, _ = values
+        if health is _OK:
+            status = _VALID
+        else:
+            status = _STATUS_OF_HEALTH[health]
+            if status is _INITIALISING:
+                return self._publish(t, Estimate(*values), out)
+        try:
+            data, status = self._encode_valid(
+                rate * _KPA, pressure * _KPA, status, temperature - _ZERO_C_K
+            )
+        except (ValueError, OverflowError):  # not finite, or beyond a float once scaled
+            return self._publish(t, Estimate(*values), out)
+        # _note_pair(t), inline
+        self._last_pair_t = t
+        due = t + self._stale_s
+        limit = self._t_limit
+        self._t_safe = due if due < limit else limit  # noqa: FURB136 (min() costs a call)
+        self._last_status = status
+        self._status_counts[status] += 1
+        frame_out = _new_tuple(
+            CanFrame, (t, self._rate_id, data, self._rate_ext, self._channel, False, False, False)
+        )
+        self.last_data_frame = frame_out
+        out.append(frame_out)
+        return out
+
+    def _publish(self, t: float, estimate: Estimate, out: list[CanFrame]) -> list[CanFrame]:
+        """The BRAKE_RATE frame of one estimate, by the general rules."""
+        self._estimate_values = estimate
         status = _STATUS_OF_HEALTH[estimate.health]
         if status is RateStatus.INITIALISING:
             # Still warming up; the inputs are fresh all the same.
-            self._last_pair_t = t
+            self._note_pair(t)
             frame_out = self._rate_frame(t, None, status)
         elif not (math.isfinite(estimate.rate_pa_s) and math.isfinite(estimate.pressure_pa)
                   and math.isfinite(estimate.temperature_k)):
             frame_out = self._rate_frame(t, None, RateStatus.INVALID_INPUT)
         else:
-            self._last_pair_t = t
+            self._note_pair(t)
             frame_out = self._rate_frame(t, estimate, status)
         self.last_data_frame = frame_out
         out.append(frame_out)
         return out
+
+    # -- state ------------------------------------------------------------------------
+    @property
+    def counters(self) -> PipelineCounters:
+        """Running totals since construction (a snapshot)."""
+        decoder = self.decoder
+        sensor_frames = decoder.input_frames
+        return replace(
+            self._counters,
+            frames=sensor_frames + decoder.ignored_frames + decoder.error_frames,
+            sensor_frames=sensor_frames,
+            accepted=decoder.accepted_frames - self._counters.implausible,
+            unpaired=self.pairer.unpaired,
+            bus_errors=self._counters.bus_errors + decoder.error_frames,
+        )
+
+    @property
+    def outputs_by_status(self) -> Counter[RateStatus]:
+        """BRAKE_RATE frames sent per RATE_Status since construction (a copy)."""
+        return Counter({RateStatus(s): n for s, n in enumerate(self._status_counts) if n})
+
+    @property
+    def last_status(self) -> RateStatus:
+        """RATE_Status of the last BRAKE_RATE frame."""
+        return self._last_status
+
+    @property
+    def last_estimate(self) -> Estimate | None:
+        """The estimator's result for the last pair, or None before the first."""
+        values = self._estimate_values
+        if values is None or isinstance(values, Estimate):
+            return values
+        return Estimate(*values)
+
+    @property
+    def last_measurement(self) -> Measurement | None:
+        """The last pair given to the estimator, or None before the first."""
+        values = self._pair_values
+        return None if values is None else Measurement(*values)
 
     @property
     def rate_frame_id(self) -> int:
@@ -238,16 +387,16 @@ class Pipeline:
     # -- daemon hooks -----------------------------------------------------------------
     def note_bus_error(self, count: int = 1) -> None:
         """Count CAN error frames / controller errors reported by the bus layer."""
-        self.counters.bus_errors += count
+        self._counters.bus_errors += count
 
     def note_tx_dropped(self, count: int = 1) -> None:
         """Count frames the sender dropped after bounded retries."""
-        self.counters.tx_dropped += count
+        self._counters.tx_dropped += count
         self._sticky_bits |= HEALTH_TX_DROPS
 
     def note_bus_reopen(self) -> None:
         """Count a close-and-reopen of the bus after a fault."""
-        self.counters.bus_reopens += 1
+        self._counters.bus_reopens += 1
         self._sticky_bits |= HEALTH_BUS_REOPENED
 
     def stop_frame(self, t_s: float) -> CanFrame:
@@ -268,14 +417,15 @@ class Pipeline:
             if saturated and status is RateStatus.VALID:
                 status = RateStatus.DEGRADED
                 data = self.rate_encoder.reencode_status(data, status)
-        self.last_status = status
-        self.outputs_by_status[status] += 1
+        self._last_status = status
+        self._status_counts[status] += 1
         return CanFrame(t_s, self._rate_id, data, self._rate_ext, self._channel)
 
     def _diag_frames(self, t_s: float) -> list[CanFrame]:
         estimate = self.last_estimate
-        counters = self.counters
-        rejected = self.decoder.rejected_frames
+        counters = self._counters  # plus what the decoder counts
+        decoder = self.decoder
+        rejected = decoder.rejected_frames
         bits = self._sticky_bits | (estimate.health_bits if estimate else 0)
         if self._last_pair_t is None:
             bits |= HEALTH_INPUTS_STALE
@@ -285,20 +435,19 @@ class Pipeline:
             health_bits=bits,
             reynolds=estimate.reynolds if estimate else 0.0,
             time_constant_s=estimate.time_constant_s if estimate else 0.0,
-            rx_sensor_frames=counters.accepted,
+            rx_sensor_frames=decoder.accepted_frames - counters.implausible,
             rx_rejected=rejected + counters.implausible,
-            lost_frames=self.decoder.lost_frames,
-            bus_errors=counters.bus_errors,
+            lost_frames=decoder.lost_frames,
+            bus_errors=counters.bus_errors + decoder.error_frames,
             tx_dropped=counters.tx_dropped,
             bus_reopens=counters.bus_reopens,
             pd_offset_pa=estimate.pd_offset_pa if estimate else 0.0,
             heat_transfer_w_k=estimate.heat_transfer_w_k if estimate else 0.0,
             temp_innovation_k=estimate.temp_innovation_k if estimate else 0.0,
         )
-        return [
-            CanFrame(t_s, self._diag_id, payload, self._diag_ext, self._channel)
-            for payload in self.diag_encoder.encode(snapshot)
-        ]
+        head, tail = (t_s, self._diag_id), (self._diag_ext, self._channel, False, False, False)
+        return [_new_tuple(CanFrame, head + (payload,) + tail)
+                for payload in self.diag_encoder.encode(snapshot)]
 
 
 def _output_layout(db: Database, name: str, key: str) -> MessageLayout:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import gzip
 import io
-from dataclasses import replace
 from pathlib import Path
 
 import can
@@ -494,7 +493,7 @@ def test_python_can_fd_remote_error_frames(tmp_path: Path) -> None:
     write_python_can(path, msgs)
     items = [i for i in iter_log(path) if isinstance(i, CanFrame)]
     assert [i.timestamp_s for i in items] == pytest.approx([t0, t0 + 1, t0 + 2])
-    assert [replace(i, timestamp_s=0.0) for i in items] == [
+    assert [i._replace(timestamp_s=0.0) for i in items] == [
         CanFrame(0.0, 0x124, b"", False, "can1", is_remote_frame=True),
         CanFrame(0.0, 0x125, bytes(range(12)), False, "can0", is_fd=True),
         CanFrame(0.0, 0, b"", True, "can0", is_error_frame=True),
