@@ -1,0 +1,141 @@
+"""Per-sample cost of the Kalman estimator (µs per PD sample, one core), and EKF vs UKF.
+
+Measurements come from a simulated log (``rtrate.sim``) through the pipeline's decoder
+and pairing, so the estimator sees exactly what ``rtrate replay`` gives it. Timed:
+
+    lean          KalmanEstimator (plain-float EKF step, rtrate.estimators.ekf_core)
+    filterpy-ekf  the same filter with filterpy's ExtendedKalmanFilter doing the matrix work
+    filterpy-ukf  the same model as an UnscentedKalmanFilter (filterpy, Merwe sigma points)
+    parts         the lean step's pieces, and filterpy's bare predict()+update() on fixed
+                  5×5 matrices (its per-call overhead, without any model)
+
+Each figure is the best of several passes over all samples (the minimum is the cost;
+the rest is other load on the machine). The accuracy of the three on the same data
+(RMS / p99 of |error| in % of peak, 5 ms after switching masked) is printed with it.
+
+    .venv/bin/python bench/kalman_step.py [--scenarios paper,abs] [--repeat 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import timeit
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import accuracy as acc_bench
+from filterpy.kalman import ExtendedKalmanFilter
+
+from rtrate.config import BUNDLED_CONFIG_PATH, Config, load_config
+from rtrate.estimators.kalman import KalmanEstimator
+from rtrate.evaluate import accuracy
+from rtrate.pipeline import Pipeline
+from rtrate.samples import Measurement
+from rtrate.sim.scenarios import load_scenario
+from rtrate.sim.simulation import SimResult, simulate
+
+CORES = ("lean", "filterpy-ekf", "filterpy-ukf")
+
+
+def measurements(config: Config, result: SimResult) -> list[Measurement]:
+    """The paired measurements the pipeline hands to its estimator."""
+    pipeline = Pipeline(config)
+    out: list[Measurement] = []
+    for frame in result.frames:
+        pipeline.process(frame)
+        m = pipeline.last_measurement
+        if m is not None and (not out or out[-1] is not m):
+            out.append(m)
+    return out
+
+
+def per_update_us(config: Config, ms: list[Measurement], core: str, repeat: int) -> float:
+    """Best-of-``repeat`` µs per ``update()`` over all measurements."""
+    best = float("inf")
+    for _ in range(repeat):
+        est = KalmanEstimator(config, core=core)
+        update = est.update
+        start = time.perf_counter()
+        for m in ms:
+            update(m)
+        best = min(best, (time.perf_counter() - start) / len(ms))
+    return best * 1e6
+
+
+def parts_us(config: Config, ms: list[Measurement], repeat: int) -> dict[str, float]:
+    """Cost of the pieces of one lean step, µs."""
+    est = KalmanEstimator(config)
+    for m in ms[: len(ms) // 3]:  # mid-application state
+        est.update(m)
+    ekf, model = est.ekf, est.model
+    x0, p0 = list(ekf.x), [list(r) for r in ekf.P]
+    p, th, lh, _, thb = x0
+    g = {"ekf": ekf, "model": model, "x0": x0, "p0": p0, "p": p, "th": th, "lh": lh, "thb": thb}
+    reset = "ekf.x = list(x0); ekf.P = [list(r) for r in p0]"
+    n = 2000
+
+    def t(stmt: str) -> float:
+        return min(timeit.repeat(stmt, setup=reset, globals=g, number=1, repeat=n)) * 1e6
+
+    kf = ExtendedKalmanFilter(dim_x=5, dim_z=1)
+    kf.x = np.array(x0).reshape(5, 1)
+    kf.P = np.array(p0)
+    kf.F = np.eye(5)
+    kf.Q = np.eye(5) * 1e-6
+    h = np.zeros((1, 5))
+    h[0, 0] = 1.0
+    g.update(kf=kf, h=h, z=np.array([[p]]), r=np.array([[1700.0]]))
+
+    def bare() -> None:
+        kf.predict()
+        kf.update(g["z"], lambda _x: h, lambda x: h @ x, R=g["r"])
+
+    g["bare"] = bare
+    return {
+        "model.linearise (one evaluation)": t("model.linearise(p, th, lh, thb, 500.0)"),
+        "predict (x⁻, F P Fᵀ + Q)": t("ekf.predict(0.001, 500.0, 505.0, 1.0)"),
+        "update_scalar (Joseph, H = e₀)": t("ekf.update_scalar(0, 20.0, 1700.0, ekf.P[0][0] + 1700.0, (2,))"),
+        "filterpy EKF predict()+update(), fixed 5×5, no model": min(
+            timeit.repeat("bare()", globals=g, number=1, repeat=n)) * 1e6,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenarios", default="paper,abs,release")
+    parser.add_argument("--repeat", type=int, default=7)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    base = load_config(BUNDLED_CONFIG_PATH)
+    labels = {s[0]: s for s in acc_bench.SCENARIOS}
+    print("| scenario | core | µs per PD sample | RMS masked % | p99 masked % |")
+    print("|---|---|---|---|---|")
+    first = None
+    for label in args.scenarios.split(","):
+        _, name, overrides = labels[label]
+        result = simulate(load_scenario(name, overrides), args.seed)
+        cfg = acc_bench.scenario_config(base, result, "kalman")
+        ms = measurements(cfg, result)
+        truth = acc_bench.truth_of(result)
+        first = first or (cfg, ms)
+        for core in CORES:
+            reps = args.repeat if core == "lean" else max(1, args.repeat // 3)
+            us = per_update_us(cfg, ms, core, reps)
+            a = accuracy(acc_bench.published(cfg, result, KalmanEstimator(cfg, core=core)), truth)
+            print(f"| {label} | {core} | {us:.1f} | {a.rms_masked_pct:.2f} | {a.p99_masked_pct:.2f} |")
+    assert first is not None
+    print("\n| piece of the lean step | µs |\n|---|---|")
+    for what, us in parts_us(first[0], first[1], args.repeat).items():
+        print(f"| {what} | {us:.1f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,175 @@
+"""The same filter on filterpy's ExtendedKalmanFilter and UnscentedKalmanFilter.
+
+Drop-in replacements for rtrate.estimators.ekf_core.ContainerEKF (same x, P, predict,
+update_scalar), used by tests/test_kalman_core.py to check the plain-float step against
+filterpy and by bench/kalman_step.py to compare cost and accuracy:
+``KalmanEstimator(config, core="filterpy-ekf" | "filterpy-ukf")``. Not for the hot path.
+
+EKF: the model's Jacobian gives F = I + Δt A; filterpy's ``predict()`` propagates
+P = F P Fᵀ + Q (its ``predict_x`` is replaced by the model's mean propagation) and
+``update()`` is its Joseph-form update with H = e_i. filterpy has no consider parameters,
+so an update with frozen states is done here with the same Joseph formula.
+
+UKF: Van der Merwe's scaled sigma points (α = 0.5, β = 2, κ = 0) through the nonlinear
+step (explicit midpoint rule on the model's derivatives), the same Q; the measurement is
+linear, so its update equals the EKF's up to the prior.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+from rtrate.estimators.ekf_core import ContainerEKF, _phis
+from rtrate.estimators.thermal_model import N_STATE, ContainerModel
+
+_MAX_SUBSTEP_S = 0.00125
+_NOMINAL_DT_S = 0.001
+
+
+def transition(core: ContainerEKF, dt: float, ua: float, ub: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(F (5,5), Q (5,5), b (5,)) of one step from the current core.x, as ContainerEKF builds them."""
+    model = core.model
+    p, th, h, _, thb = core.x
+    um = 0.5 * (ua + ub)
+    a = np.zeros((N_STATE, N_STATE))
+    b = np.zeros(N_STATE)
+    model.jacobians(p, th, h, thb, um, a, b)
+    a[4, 4] += core.chamber_drive_gain
+    f = np.eye(N_STATE) + dt * a
+    # the stiff θ mode exactly, as ContainerEKF._substep
+    phi1, phi2, _ = _phis(dt * a[1, 1])
+    f[1, :] = dt * phi1 * a[1, :]
+    f[1, 1] = 1.0 + dt * a[1, 1] * phi1
+    f[0, 1] = a[0, 1] * dt * phi1
+    for j in (0, 2, 4):
+        f[0, j] += a[0, 1] * dt * dt * phi2 * a[1, j]
+    b = b.copy()
+    b[1] *= phi1
+    q = np.zeros((N_STATE, N_STATE))
+    q[1, 1] = dt * core.q_theta
+    q[2, 2] = dt * core.q_h
+    q[4, 4] = dt * core.q_b
+    q += dt * dt * core.var_u * np.outer(b, b)
+    qf = dt * core.flow_error * b[0] * um
+    qi = dt * core.integration_error * b[0] * (ub - ua)
+    q[0, 0] += qf * qf + qi * qi
+    return f, q, b
+
+
+class _NumpyCore(ContainerEKF):
+    """Shared parts: x and P kept as lists (the estimator's interface), numpy inside."""
+
+    def predict(self, dt: float, u0: float, u1: float, du_transient: float = 0.0) -> None:
+        if dt <= _MAX_SUBSTEP_S:
+            self._numpy_step(dt, u0, u1, du_transient)
+            return
+        n = math.ceil(dt / _NOMINAL_DT_S)
+        for i in range(n):
+            self._numpy_step(dt / n, u0 + (u1 - u0) * i / n, u0 + (u1 - u0) * (i + 1) / n, 0.0)
+
+    def _numpy_step(self, dt: float, ua: float, ub: float, du_transient: float) -> None:
+        raise NotImplementedError
+
+    def _joseph(self, i: int, nu: float, r_var: float, s: float, frozen: tuple[int, ...]) -> None:
+        p = np.array(self.P)
+        k = p[:, i] / s
+        for j in frozen:
+            k[j] = 0.0
+        x = np.array(self.x) + k * nu
+        ikh = np.eye(N_STATE)
+        ikh[:, i] -= k
+        p = ikh @ p @ ikh.T + r_var * np.outer(k, k)
+        self.set(x, p)
+
+
+class FilterpyEKFCore(_NumpyCore):
+    """ContainerEKF's step on filterpy.kalman.ExtendedKalmanFilter."""
+
+    def __init__(self, model: ContainerModel, **kwargs: float) -> None:
+        super().__init__(model, **kwargs)
+        self.kf = ExtendedKalmanFilter(dim_x=N_STATE, dim_z=1)
+
+    def _numpy_step(self, dt: float, ua: float, ub: float, du_transient: float) -> None:
+        f, q, _ = transition(self, dt, ua, ub)
+        p0 = self.P
+        # the mean as ContainerEKF propagates it (the same model and step)
+        ContainerEKF._substep(self, dt, ua, ub, du_transient)
+        x_prior = np.array(self.x)
+        self.P = p0
+        kf = self.kf
+        kf.x = x_prior.reshape(N_STATE, 1)
+        kf.P = np.array(self.P)
+        kf.F = f
+        kf.Q = q
+        kf.predict_x = lambda u=0: None  # x⁻ is already set
+        # P⁻ = F P Fᵀ + Q
+        kf.predict()
+        self.set(kf.x.ravel(), kf.P)
+
+    def update_scalar(self, i: int, nu: float, r_var: float, s: float, frozen: tuple[int, ...] = ()) -> None:
+        if frozen:
+            self._joseph(i, nu, r_var, s, frozen)
+            return
+        kf = self.kf
+        kf.x = np.array(self.x).reshape(N_STATE, 1)
+        kf.P = np.array(self.P)
+        h = np.zeros((1, N_STATE))
+        h[0, i] = 1.0
+        z = np.array([[nu + self.x[i]]])
+        # S = H P Hᵀ + R, K = P Hᵀ S⁻¹, x += K ν, P = (I − K H) P (I − K H)ᵀ + K R Kᵀ
+        kf.update(z, lambda _x: h, lambda x_: h @ x_, R=np.array([[r_var]]))
+        self.set(kf.x.ravel(), kf.P)
+
+
+class FilterpyUKFCore(_NumpyCore):
+    """The filter as an unscented Kalman filter (filterpy.kalman.UnscentedKalmanFilter)."""
+
+    def __init__(self, model: ContainerModel, **kwargs: float) -> None:
+        super().__init__(model, **kwargs)
+        points = MerweScaledSigmaPoints(N_STATE, alpha=0.5, beta=2.0, kappa=0.0)
+        self.kf = UnscentedKalmanFilter(dim_x=N_STATE, dim_z=1, dt=_NOMINAL_DT_S,
+                                        hx=lambda x: x[:1], fx=self._fx, points=points)
+
+    def _fx(self, x: np.ndarray, dt: float, ua: float = 0.0, ub: float = 0.0) -> np.ndarray:
+        model = self.model
+        p, th, h, ths, thb = (float(v) for v in x)
+        # explicit midpoint rule
+        d = model.derivatives(p, th, h, ths, thb, ua)
+        um = 0.5 * (ua + ub)
+        hd = 0.5 * dt
+        d = model.derivatives(p + hd * d[0], th + hd * d[1], h, ths + hd * d[2], thb + hd * d[3], um)
+        return np.array([p + dt * d[0], th + dt * d[1], h, ths + dt * d[2],
+                         thb + dt * (d[3] + self.chamber_drive)])
+
+    def _numpy_step(self, dt: float, ua: float, ub: float, du_transient: float) -> None:
+        _, q, b = transition(self, dt, ua, ub)
+        kf = self.kf
+        kf.x = np.array(self.x)
+        kf.P = np.array(self.P)
+        kf.Q = q
+        kf.predict(dt=dt, ua=ua, ub=ub)
+        if du_transient != 0.0:
+            z = b[0] * dt
+            cz = z / 12.0 if z < 1e-3 else 1.0 / -math.expm1(-z) - 1.0 / z - 0.5
+            kf.x = kf.x + b * (du_transient * dt * cz)
+        x = kf.x
+        self.rate_prior = self.model.rate(x[0], x[1], x[2], x[4], ub)
+        self.set(x, 0.5 * (kf.P + kf.P.T))
+
+    def update_scalar(self, i: int, nu: float, r_var: float, s: float, frozen: tuple[int, ...] = ()) -> None:
+        kf = self.kf
+        prior = np.array(self.x)
+        kf.x = prior.copy()
+        kf.P = np.array(self.P)
+        kf.sigmas_f = kf.points_fn.sigma_points(kf.x, kf.P)
+        kf.update(np.array([nu + prior[i]]), R=r_var, hx=lambda x_: x_[i:i + 1])
+        x = kf.x
+        for j in frozen:  # no consider parameters in the UKF: keep their prior values
+            x[j] = prior[j]
+        self.set(x, 0.5 * (kf.P + kf.P.T))
+
+
+CORES = {"lean": ContainerEKF, "filterpy-ekf": FilterpyEKFCore, "filterpy-ukf": FilterpyUKFCore}
