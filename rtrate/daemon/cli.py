@@ -1,0 +1,142 @@
+"""``rtrate run`` and ``rtrate demo``: arguments, config loading, log level, exit status.
+
+Exit status of ``rtrate run`` (through ``rtrate.cli.main``): 0 after an orderly stop
+(SIGTERM, SIGINT); 78 for a ConfigError or DbcError at start (the key path in the message);
+1 for a bus that cannot be opened or a fault reopening cannot cure (systemd restarts it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import logging
+import os
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from rtrate.config import BUNDLED_CONFIG_PATH, DEFAULT_CONFIG_PATH, LOG_LEVELS, Config, load_config
+from rtrate.errors import ConfigError
+
+# syslog priorities for journald's "<N>" line prefixes (sd-daemon(3))
+_SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
+                    logging.CRITICAL: 2}
+
+
+class JournalFormatter(logging.Formatter):
+    """Prefixes each record with ``<N>`` so journald stores its priority (journalctl -p)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        """``<priority>name: message``."""
+        return f"<{_SYSLOG_PRIORITY.get(record.levelno, 6)}>{super().format(record)}"
+
+
+def _stderr_is_journal() -> bool:
+    """True when stderr is the journal stream systemd named in ``$JOURNAL_STREAM``."""
+    value = os.environ.get("JOURNAL_STREAM", "")
+    try:
+        device, inode = (int(part) for part in value.split(":"))
+        st = os.fstat(sys.stderr.fileno())
+    except (ValueError, OSError):
+        return False
+    return st.st_dev == device and st.st_ino == inode
+
+
+def _configure_logging(level: str) -> None:
+    """Set the level; under journald give stderr records ``<N>`` priority prefixes."""
+    root = logging.getLogger()
+    root.setLevel(getattr(logging, level.upper()))
+    if _stderr_is_journal():
+        for handler in root.handlers:
+            if isinstance(handler, logging.StreamHandler) and handler.stream is sys.stderr:
+                handler.setFormatter(JournalFormatter("%(name)s: %(message)s"))
+
+
+def _freeze_heap() -> None:
+    """Move everything alive into the permanent generation: full collections take µs, not ms."""
+    gc.unfreeze()
+    gc.collect()
+    gc.freeze()
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``rtrate run``."""
+    p.add_argument("--config", metavar="FILE", default=str(DEFAULT_CONFIG_PATH),
+                   help=f"YAML configuration (default {DEFAULT_CONFIG_PATH})")
+    p.add_argument("--channel", metavar="NAME", help="CAN interface, overrides can.channel")
+    p.add_argument("--log-level", choices=LOG_LEVELS, default=argparse.SUPPRESS,
+                   help="overrides log_level of the config")
+
+
+def _loader(path: Path, channel: str | None) -> Config:
+    config = load_config(path)
+    if channel is None:
+        return config
+    if not channel or channel.split() != [channel]:
+        raise ConfigError("--channel", f"expected an interface name without spaces, got {channel!r}")
+    return replace(config, can=replace(config.can, channel=channel))
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """``rtrate run``: the daemon, until SIGTERM or SIGINT."""
+    from rtrate.daemon.service import Service
+    from rtrate.daemon.signals import Control, installed
+    from rtrate.sdnotify import SdNotifier
+
+    path = Path(args.config)
+    channel: str | None = args.channel
+    flag_level: str | None = getattr(args, "log_level", None)
+    config = _loader(path, channel)
+    _configure_logging(flag_level or config.log_level)
+
+    def reload_config() -> Config:
+        return _loader(path, channel)
+
+    def apply(new: Config) -> None:
+        _configure_logging(flag_level or new.log_level)
+        _freeze_heap()
+
+    control = Control()
+    with SdNotifier() as notifier, installed(control):
+        service = Service(config, load_config=reload_config, notifier=notifier, control=control,
+                          on_config=apply)
+        _freeze_heap()  # the DBC, numpy and cantools objects: ~5 ms per full collection
+        return service.run()
+
+
+def _speed(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.01 <= value <= 100.0:
+        raise argparse.ArgumentTypeError(f"expected 0.01 to 100, got {text}")
+    return value
+
+
+def add_demo_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``rtrate demo``."""
+    p.add_argument("--scenario", default="paper", metavar="NAME|FILE.yaml",
+                   help="simulator scenario (default: paper)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. --set duration_s=0.5 (repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="rtrate configuration (default: the bundled one; the bus is replaced "
+                        "by a private virtual bus)")
+    p.add_argument("--out", metavar="DIR", default="out/demo", help="output directory (out/demo)")
+    p.add_argument("--speed", type=_speed, default=1.0,
+                   help="pace of the sensor ECU: 1.0 = real time, 0.5 = half speed (default 1.0)")
+    p.add_argument("--no-plot", action="store_true", help="skip the PNG plot")
+
+
+def demo_command(args: argparse.Namespace) -> int:
+    """``rtrate demo``: the live daemon on a virtual bus fed by the simulator."""
+    from rtrate.daemon.demo import DemoOptions, run_demo
+
+    options = DemoOptions(
+        scenario=args.scenario, overrides=tuple(args.overrides), seed=args.seed,
+        config_path=Path(args.config) if args.config else BUNDLED_CONFIG_PATH,
+        out_dir=Path(args.out), speed=args.speed, plot=not args.no_plot,
+    )
+    return run_demo(options, sys.stdout)

@@ -1,0 +1,83 @@
+"""What the service is built from besides the config: clocks, loop timing, taps."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from enum import Enum
+from typing import Protocol
+
+from rtrate.daemon.bus import SensorId
+from rtrate.frames import CanFrame
+from rtrate.pipeline import Pipeline
+
+
+class Clock(Protocol):
+    """The receive clock, a monotonic clock for scheduling, and sleep (fakes in tests)."""
+
+    def time(self) -> float:
+        """Receive-clock seconds (the clock of ``msg.timestamp``)."""
+        ...
+
+    def monotonic(self) -> float:
+        """Monotonic seconds for watchdog, status and backoff."""
+        ...
+
+    def sleep(self, seconds: float) -> None:
+        """Block for ``seconds``."""
+        ...
+
+
+class SystemClock:
+    """time.time (CLOCK_REALTIME, SocketCAN's and the virtual bus's clock), time.monotonic."""
+
+    def time(self) -> float:
+        """Receive-clock seconds."""
+        return time.time()
+
+    def monotonic(self) -> float:
+        """Monotonic seconds."""
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        """Block for ``seconds``."""
+        time.sleep(seconds)
+
+
+class Cause(Enum):
+    """Why the pipeline produced an output frame."""
+
+    START = "start"
+    FRAME = "frame"  # Pipeline.process: what replay produces for the same frames
+    TICK = "tick"  # Pipeline.advance on an idle tick
+    STOP = "stop"
+
+
+class Tap(Protocol):
+    """Observer of the loop's traffic (the demo's recorder, tests); runs in the loop's thread."""
+
+    def on_received(self, frame: CanFrame) -> None:
+        """A frame passed the receive filter."""
+        ...
+
+    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause) -> None:
+        """The pipeline produced ``frame``; ``sent`` is False when it was dropped."""
+        ...
+
+
+@dataclass(frozen=True, slots=True)
+class LoopTiming:
+    """The loop's own periods (s) and limits."""
+
+    recv_timeout_s: float = 0.002  # idle tick period; bounds the reaction to signals
+    status_period_s: float = 1.0
+    backoff_initial_s: float = 0.1
+    backoff_max_s: float = 2.0
+    rx_error_limit: int = 10  # consecutive receive errors before the bus is reopened
+
+
+def sensor_ids(pipeline: Pipeline) -> list[SensorId]:
+    """(identifier, extended) of every configured input (PI, PD, TI if enabled)."""
+    decoder = pipeline.decoder
+    layouts = [decoder.decoder(quantity).layout for quantity in decoder.quantities]
+    return [(layout.frame_id, layout.is_extended) for layout in layouts]

@@ -1,0 +1,203 @@
+"""The daemon on a real SocketCAN interface (vcan): kernel filters, kernel timestamps, link faults.
+
+Run with ``make test-vcan``. Without CAN in the kernel these tests skip (the fixtures say
+why). The link tests need root and ip(8) and skip otherwise; they take a second or two
+because the daemon's reopen backoff runs on the real clock.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, Self
+
+import can
+import pytest
+
+from rtrate.config import load_config
+from rtrate.daemon.runtime import Cause
+from rtrate.daemon.service import Service
+from rtrate.frames import CanFrame
+from rtrate.pipeline import Pipeline
+from tests.synth import stream
+from tests.test_daemon_fakes import PD_ID, PI_ID, RATE_ID, write_config
+
+pytestmark = pytest.mark.vcan
+
+WAIT_S = 10.0  # generous: emulated VMs are slow; only bounds a failure
+
+
+class Recorder:
+    """Tap: received frames and produced outputs (the service thread appends, the test reads)."""
+
+    def __init__(self) -> None:
+        self.received: list[CanFrame] = []
+        self.outputs: list[tuple[CanFrame, bool, Cause]] = []
+
+    def on_received(self, frame: CanFrame) -> None:
+        self.received.append(frame)
+
+    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause) -> None:
+        self.outputs.append((frame, sent, cause))
+
+
+class Running:
+    """A Service looping in a thread; its exception is re-raised by stop()."""
+
+    def __init__(self, service: Service) -> None:
+        self.service = service
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        try:
+            self.service.run()
+        except BaseException as err:  # noqa: BLE001 - re-raised in the test
+            self.error = err
+
+    def __enter__(self) -> Self:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.service.control.request_stop("test done")
+        self.thread.join(WAIT_S)
+        assert not self.thread.is_alive(), "service did not stop"
+        if self.error is not None:
+            raise self.error
+
+
+def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+def _service(tmp_path: Path, channel: str, recorder: Recorder) -> Service:
+    cfg = write_config(tmp_path / "rtrate.yaml", channel, interface="socketcan")
+    return Service(load_config(cfg), tap=recorder)
+
+
+def _message(frame: CanFrame) -> can.Message:
+    return can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=True)
+
+
+def test_kernel_filters_keep_other_traffic_out_and_live_equals_the_pipeline(
+        tmp_path: Path, vcan_channel: str, make_bus: Any) -> None:
+    recorder = Recorder()
+    service = _service(tmp_path, vcan_channel, recorder)
+    frames = stream(0.1, lambda t: 150.0 + 400.0 * t, lambda t: 1.0)
+    tx = make_bus()
+    ebs = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
+    with Running(service):
+        wait_until(lambda: bool(recorder.outputs), "the daemon's first output")
+        for frame in frames:
+            tx.send(_message(frame))
+            tx.send(can.Message(arbitration_id=0x0CF00400, data=bytes(8), is_extended_id=True))
+            tx.send(can.Message(arbitration_id=PI_ID & 0x7FF, data=bytes(8), is_extended_id=False))
+            time.sleep(0.0005)
+        wait_until(lambda: len(recorder.received) >= len(frames), "all sensor frames")
+        time.sleep(0.05)
+    assert service.stats.rx_frames == len(frames)  # the kernel dropped everything else
+    assert {f.arbitration_id for f in recorder.received} == {PI_ID, PD_ID}
+    stamps = [f.timestamp_s for f in recorder.received]
+    assert stamps == sorted(stamps) and abs(stamps[-1] - time.time()) < 60  # CLOCK_REALTIME
+    live = [f for f, _, cause in recorder.outputs if cause is not Cause.STOP]
+    pipeline = Pipeline(service.config)
+    expected = pipeline.start(live[0].timestamp_s)
+    for frame in recorder.received:
+        expected.extend(pipeline.process(frame))
+    assert live[:len(expected)] == expected
+    # and the daemon's frames went out on the bus, for the EBS controller
+    got = ebs.recv(WAIT_S)
+    assert got is not None and got.arbitration_id == RATE_ID
+
+
+def test_error_frames_reach_the_daemon_through_its_kernel_filter(
+        tmp_path: Path, vcan_channel: str, make_bus: Any) -> None:
+    recorder = Recorder()
+    service = _service(tmp_path, vcan_channel, recorder)
+    tx = make_bus()
+    with Running(service):
+        wait_until(lambda: bool(recorder.outputs), "the daemon's first output")
+        try:
+            tx.send(can.Message(arbitration_id=0x004, data=bytes(8), is_error_frame=True,
+                                is_extended_id=False))
+        except can.CanError as err:
+            pytest.skip(f"this kernel refuses user-space error frames on vcan: {err}")
+        deadline = time.monotonic() + 2.0
+        while not service.stats.error_frames and time.monotonic() < deadline:
+            time.sleep(0.01)
+    if not service.stats.error_frames:
+        pytest.skip("this kernel does not loop user-space error frames back on vcan")
+    assert service.pipeline.counters.bus_errors >= 1
+    assert any(f.is_error_frame for f in recorder.received)
+
+
+def _ip() -> str:
+    if os.geteuid() != 0:
+        pytest.skip("needs root to take the interface down")
+    ip = shutil.which("ip") or shutil.which("ip", path="/usr/sbin:/sbin:/usr/bin:/bin")
+    if ip is None:
+        pytest.skip("ip(8) not found")
+    return ip
+
+
+def _run(*cmd: str) -> None:
+    subprocess.run(cmd, check=True, capture_output=True, timeout=30)
+
+
+@pytest.fixture
+def own_vcan(vcan_channel: str) -> Iterator[str]:
+    """A private vcan interface the test may take down and delete."""
+    ip = _ip()
+    name = f"rtv{uuid.uuid4().hex[:6]}"
+    try:
+        _run(ip, "link", "add", "dev", name, "type", "vcan")
+        _run(ip, "link", "set", "up", "dev", name)
+    except subprocess.CalledProcessError as err:
+        pytest.skip(f"cannot create {name}: {err.stderr!r}")
+    yield name
+    subprocess.run([ip, "link", "del", "dev", name], capture_output=True, timeout=30, check=False)
+
+
+def test_link_down_and_up_reopens_the_bus_and_output_resumes(tmp_path: Path, own_vcan: str) -> None:
+    ip = _ip()
+    recorder = Recorder()
+    service = _service(tmp_path, own_vcan, recorder)
+    with Running(service):
+        wait_until(lambda: service.stats.tx_frames > 5, "keep-alives on the bus")
+        _run(ip, "link", "set", "down", "dev", own_vcan)  # ENETDOWN
+        wait_until(lambda: service.bus is None, "the daemon to close the bus")
+        time.sleep(0.5)  # a few failed reopens (interface down), backing off
+        assert service.stats.reopens == 0
+        _run(ip, "link", "set", "up", "dev", own_vcan)
+        wait_until(lambda: service.stats.reopens == 1, "the reopen")
+        sent = service.stats.tx_frames
+        wait_until(lambda: service.stats.tx_frames > sent + 5, "output after the reopen")
+    assert service.pipeline.counters.bus_reopens == 1
+    assert service.stats.bus_faults >= 1
+
+
+def test_interface_removed_and_recreated_reopens_the_bus(tmp_path: Path, own_vcan: str) -> None:
+    ip = _ip()
+    recorder = Recorder()
+    service = _service(tmp_path, own_vcan, recorder)
+    with Running(service):
+        wait_until(lambda: service.stats.tx_frames > 5, "keep-alives on the bus")
+        _run(ip, "link", "del", "dev", own_vcan)  # ENODEV / ENXIO
+        wait_until(lambda: service.bus is None, "the daemon to close the bus")
+        time.sleep(0.5)
+        _run(ip, "link", "add", "dev", own_vcan, "type", "vcan")
+        _run(ip, "link", "set", "up", "dev", own_vcan)
+        wait_until(lambda: service.stats.reopens == 1, "the reopen")
+        sent = service.stats.tx_frames
+        wait_until(lambda: service.stats.tx_frames > sent + 5, "output after the reopen")
