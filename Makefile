@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 
-.PHONY: test test-vcan demo lint bench clean
+.PHONY: test test-vcan demo demo-offline lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -23,11 +23,18 @@ test: $(STAMP)
 test-vcan: $(STAMP)
 	tools/vcan-vm -- $(abspath $(BIN)/python) -m pytest tests/vcan -q -p no:cacheprovider
 
+# The live main job: the daemon on python-can's virtual bus fed by a simulated sensor
+# ECU at real pace through one brake cycle, then accuracy against truth and a plot.
 demo: $(STAMP)
 	@mkdir -p $(OUT)
 	$(BIN)/rtrate design
+	$(BIN)/rtrate demo --scenario paper --estimator kalman --out $(OUT)/demo
+
+# The offline path of the same job: simulate, replay, evaluate, plot.
+demo-offline: $(STAMP)
+	@mkdir -p $(OUT)
 	$(BIN)/rtrate simulate --scenario paper --seed 1 --output $(OUT)/paper.log --truth $(OUT)/paper_truth.csv
-	$(BIN)/rtrate replay $(OUT)/paper.log --output $(OUT)/paper_rtrate.log --csv $(OUT)/paper_rtrate.csv
+	$(BIN)/rtrate replay $(OUT)/paper.log --estimator kalman --output $(OUT)/paper_rtrate.log --csv $(OUT)/paper_rtrate.csv
 	$(BIN)/rtrate evaluate $(OUT)/paper_rtrate.csv $(OUT)/paper_truth.csv
 	$(BIN)/rtrate plot $(OUT)/paper_rtrate.csv $(OUT)/paper_truth.csv --output $(OUT)/paper.png
 

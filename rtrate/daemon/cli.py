@@ -15,7 +15,14 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from rtrate.config import BUNDLED_CONFIG_PATH, DEFAULT_CONFIG_PATH, LOG_LEVELS, Config, load_config
+from rtrate.config import (
+    BUNDLED_CONFIG_PATH,
+    DEFAULT_CONFIG_PATH,
+    ESTIMATORS,
+    LOG_LEVELS,
+    Config,
+    load_config,
+)
 from rtrate.errors import ConfigError
 
 # syslog priorities for journald's "<N>" line prefixes (sd-daemon(3))
@@ -128,6 +135,8 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=_speed, default=1.0,
                    help="pace of the sensor ECU: 1.0 = real time, 0.5 = half speed (default 1.0)")
     p.add_argument("--no-plot", action="store_true", help="skip the PNG plot")
+    p.add_argument("--estimator", choices=ESTIMATORS, default=None,
+                   help="override estimator.kind of the configuration")
 
 
 def demo_command(args: argparse.Namespace) -> int:
@@ -138,5 +147,6 @@ def demo_command(args: argparse.Namespace) -> int:
         scenario=args.scenario, overrides=tuple(args.overrides), seed=args.seed,
         config_path=Path(args.config) if args.config else BUNDLED_CONFIG_PATH,
         out_dir=Path(args.out), speed=args.speed, plot=not args.no_plot,
+        estimator=args.estimator,
     )
     return run_demo(options, sys.stdout)

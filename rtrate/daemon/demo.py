@@ -66,6 +66,7 @@ class DemoOptions:
     out_dir: Path
     speed: float = 1.0
     plot: bool = True
+    estimator: str | None = None  # overrides estimator.kind
 
 
 class Recorder:
@@ -150,9 +151,11 @@ class SensorEcu:
             bus.shutdown()
 
 
-def demo_config(path: Path) -> Config:
+def demo_config(path: Path, estimator: str | None = None) -> Config:
     """The configuration at ``path`` with the bus replaced by a private virtual channel."""
     config = load_config(path)
+    if estimator is not None:
+        config = replace(config, estimator=replace(config.estimator, kind=estimator))
     channel = f"rtrate-demo-{uuid.uuid4().hex[:8]}"
     return replace(config, can=replace(config.can, interface="virtual", channel=channel,
                                        bitrate=None, receive_own_messages=False))
@@ -180,7 +183,7 @@ def run_demo(options: DemoOptions, out: TextIO) -> int:
     from rtrate.sim.simulation import simulate
 
     scenario = load_scenario(options.scenario, options.overrides)
-    config = demo_config(options.config_path)
+    config = demo_config(options.config_path, options.estimator)
     out.write(f"rtrate demo: simulating {scenario.name} (seed {options.seed}, "
               f"{scenario.duration_s:g} s) ...\n")
     out.flush()
