@@ -105,22 +105,24 @@ def format_report(report: DesignReport) -> str:
     lines = [
         "rtrate device design",
         f"  container V            {report.volume_m3 * 1e6:.3f} cm³",
-        f"  tube                   n = {report.tube_channels}, r = {report.tube_radius_m * 1e3:.3f} mm, "
-        f"L = {report.tube_length_m * 1e3:.1f} mm",
+        (f"  tube                   n = {report.tube_channels}, "
+         f"r = {report.tube_radius_m * 1e3:.3f} mm, L = {report.tube_length_m * 1e3:.1f} mm"),
         f"  viscosity μ(θ_a)       {report.viscosity_pa_s:.4e} Pa·s",
         f"  flow resistance r_s    {report.flow_resistance_rs:.4e} Pa²·s/kg   (eq. 8)",
         f"  rate coefficient K     {report.rate_coefficient_k:.4e} 1/(Pa·s)  (dp_i/dt = K p_i p_d)",
-        f"  time constant T        {report.time_constant_at_pa_s * 1e3:.3f} ms at p_a, "
-        f"{report.time_constant_at_pi_max_s * 1e3:.3f} ms at {report.pi_max_pa / 1e3:.0f} kPa"
-        f"   limit {report.limits['max_time_constant_s'] * 1e3:.1f} ms: {verdict(report.time_constant_ok)}",
+        (f"  time constant T        {report.time_constant_at_pa_s * 1e3:.3f} ms at p_a, "
+         f"{report.time_constant_at_pi_max_s * 1e3:.3f} ms at {report.pi_max_pa / 1e3:.0f} kPa"
+         f"   limit {report.limits['max_time_constant_s'] * 1e3:.1f} ms: "
+         f"{verdict(report.time_constant_ok)}"),
         f"  at max rate            {report.max_rate_pa_s / 1e3:.0f} kPa/s:",
-        f"    Reynolds number      {report.reynolds_at_max_rate:.0f}"
-        f"   limit {report.limits['max_reynolds']:.0f}: {verdict(report.reynolds_ok)}",
-        f"    differential p_d     {report.pd_at_max_rate_pa_at_pa / 1e3:.3f} kPa at p_a, "
-        f"{report.pd_at_max_rate_pa_at_pi_max / 1e3:.3f} kPa at {report.pi_max_pa / 1e3:.0f} kPa"
-        f"   sensor ±{report.limits['pd_full_scale_pa'] / 1e3:.3f} kPa: {verdict(report.pd_range_ok)}",
-        f"  laminar up to          {report.rate_at_laminar_limit_pa_s / 1e3:.0f} kPa/s "
-        f"(Re = {report.limits['max_reynolds']:.0f})",
+        (f"    Reynolds number      {report.reynolds_at_max_rate:.0f}"
+         f"   limit {report.limits['max_reynolds']:.0f}: {verdict(report.reynolds_ok)}"),
+        (f"    differential p_d     {report.pd_at_max_rate_pa_at_pa / 1e3:.3f} kPa at p_a, "
+         f"{report.pd_at_max_rate_pa_at_pi_max / 1e3:.3f} kPa at {report.pi_max_pa / 1e3:.0f} kPa"
+         f"   sensor ±{report.limits['pd_full_scale_pa'] / 1e3:.3f} kPa: "
+         f"{verdict(report.pd_range_ok)}"),
+        (f"  laminar up to          {report.rate_at_laminar_limit_pa_s / 1e3:.0f} kPa/s "
+         f"(Re = {report.limits['max_reynolds']:.0f})"),
         f"  verdict                {'within limits' if report.ok else 'OUTSIDE LIMITS'}",
     ]
     return "\n".join(lines)

@@ -11,7 +11,9 @@ Per frame the steps hand each other floats, not objects: an input's compiled
 ``decode_data`` gives the value, the pairer holds the PI value, an estimator with
 ``update_values`` returns the Estimate's fields and ``encode_valid`` packs them; Sample,
 Measurement and Estimate are built only when asked for (other estimators get
-``update(Measurement)``). Clock work is skipped while ``_last_t <= t < _t_safe``.
+``update(Measurement)``). Clock work is skipped while ``_last_t <= t < _t_safe``; the
+clock itself (keep-alives, RTRATE_DIAG periods, time jumps) is pipeline_clock.py, the
+start-up compilation of inputs and outputs pipeline_setup.py.
 """
 
 from __future__ import annotations
@@ -20,17 +22,16 @@ import math
 from collections import Counter
 from dataclasses import dataclass, replace
 
-from cantools.database.can import Database
-
-from rtrate.codec import MessageLayout, compile_message, load_dbc
-from rtrate.config import Config, InputConfig
-from rtrate.decoder import FrameDecoder, SensorDecoder
-from rtrate.encoder import BrakeRateEncoder, DiagEncoder, DiagSnapshot
-from rtrate.errors import ConfigError, DbcError
+from rtrate.codec import load_dbc
+from rtrate.config import Config
+from rtrate.diag import DiagEncoder, DiagSnapshot
+from rtrate.encoder import BrakeRateEncoder
 from rtrate.estimators import make_estimator
 from rtrate.estimators.base import ESTIMATOR_CODES, EstimateValues, Estimator
 from rtrate.frames import CanFrame
 from rtrate.pairing import Pairer
+from rtrate.pipeline_clock import OutputClock
+from rtrate.pipeline_setup import frame_decoder, output_layout
 from rtrate.samples import (
     HEALTH_BUS_REOPENED,
     HEALTH_INPUTS_STALE,
@@ -70,17 +71,17 @@ class PipelineCounters:
     bus_reopens: int = 0
 
 
-class Pipeline:
-    """Frames in, frames out; see the module docstring."""
+class Pipeline(OutputClock):
+    """Frames in, frames out; see the module docstring (the clock: pipeline_clock.py)."""
 
     def __init__(self, config: Config, estimator: Estimator | None = None) -> None:
         self.config = config
         self.estimator = estimator if estimator is not None else make_estimator(config)
         db = load_dbc(config.can.dbc_path)
-        self.decoder = _frame_decoder(db, config)
+        self.decoder = frame_decoder(db, config)
         can = config.can
-        rate_layout = _output_layout(db, can.brake_rate.message, "can.outputs.brake_rate.message")
-        diag_layout = _output_layout(db, can.diag.message, "can.outputs.diag.message")
+        rate_layout = output_layout(db, can.brake_rate.message, "can.outputs.brake_rate.message")
+        diag_layout = output_layout(db, can.diag.message, "can.outputs.diag.message")
         self._rate_id = rate_layout.frame_id
         self._rate_ext = rate_layout.is_extended
         self._diag_id = diag_layout.frame_id
@@ -90,11 +91,7 @@ class Pipeline:
         self._encode_valid = self.rate_encoder.encode_valid
         timing = config.timing
         self.pairer = Pairer(timing.max_skew_s, timing.temperature_stale_s)
-        self._stale_s = timing.stale_timeout_s
-        self._keepalive_s = timing.keepalive_period_s
-        self._diag_s = timing.diag_period_s
-        self._jump_s = timing.timestamp_jump_s
-        self._max_skew_s = timing.max_skew_s
+        self._init_clock(timing)
         self._min_p_i_pa = config.estimator.isothermal.min_p_i_pa
         self._channel = can.channel
         self._estimator_code = ESTIMATOR_CODES.get(self.estimator.name, 15)
@@ -107,18 +104,7 @@ class Pipeline:
         self.last_data_frame: CanFrame | None = None  # the BRAKE_RATE frame of the last pair
         self._rate_layout = rate_layout
         self._last_status = RateStatus.INITIALISING
-        self._started = False
-        self._last_t = 0.0
-        self._last_pair_t: float | None = None  # None: no valid pair since start/reset
-        self._next_keepalive_t = 0.0
-        self._next_diag_t = 0.0
-        # Frames with _last_t <= t < _t_safe need no clock work: _t_safe is the earliest
-        # periodic output and at most _jump_bound, below which t - _last_t <= timestamp_jump_s.
-        self._t_safe = -math.inf
-        self._jump_bound = -math.inf
-        self._t_limit = -math.inf  # min(_next_diag_t, _jump_bound)
         self._sticky_bits = 0
-        self._idle_status = RateStatus.INITIALISING  # keep-alive status while no pairs flow
         inputs = {q: self.decoder.decoder(q) for q in self.decoder.quantities}
         # arbitration id → input, for 29-bit and for 11-bit identifiers
         self._ext_inputs: dict[int, Quantity] = {}
@@ -131,92 +117,6 @@ class Pipeline:
         theta = inputs.get(_THETA_I)
         self._has_theta = theta is not None
         self._theta_value = theta.decode_data if theta is not None else lambda data: None
-
-    # -- time -------------------------------------------------------------------------
-    def start(self, t_s: float) -> list[CanFrame]:
-        """Start the clocks at ``t_s`` (the daemon's start, or the first frame in replay)."""
-        self._started = True
-        self._last_t = t_s
-        self._last_pair_t = None
-        self._next_keepalive_t = t_s
-        self._next_diag_t = t_s + self._diag_s
-        return self.advance(t_s)
-
-    def advance(self, t_s: float) -> list[CanFrame]:
-        """Emit the periodic frames due up to ``t_s``: keep-alives and RTRATE_DIAG."""
-        if not self._started:
-            return self.start(t_s)
-        out: list[CanFrame] = []
-        while True:
-            keepalive_due = self._keepalive_due()
-            due = min(keepalive_due, self._next_diag_t)
-            if due > t_s:
-                self._set_bounds(due)
-                return out
-            if keepalive_due <= self._next_diag_t:
-                out.append(self._keepalive(keepalive_due))
-            else:
-                out.extend(self._diag_frames(self._next_diag_t))
-                self._next_diag_t += self._diag_s
-
-    def _set_bounds(self, due: float) -> None:
-        """``_t_safe`` and its parts, for the earliest periodic output ``due`` and ``_last_t``."""
-        last_t = self._last_t
-        bound = last_t + 0.5 * self._jump_s
-        # t < bound then gives t - last_t <= jump (rounding is monotonic), for any later last_t
-        self._jump_bound = bound if bound - last_t <= self._jump_s else last_t
-        self._t_limit = min(self._next_diag_t, self._jump_bound)
-        self._t_safe = min(due, self._jump_bound)
-
-    def _keepalive_due(self) -> float:
-        if self._last_pair_t is not None:
-            # Pairs are flowing: the next keep-alive is due when they go stale.
-            return self._last_pair_t + self._stale_s
-        return self._next_keepalive_t
-
-    def _keepalive(self, t_s: float) -> CanFrame:
-        if self._last_pair_t is not None:
-            # Inputs went stale: forget state so that nothing old is ever reused.
-            self._reset_inputs()
-            self._idle_status = RateStatus.INVALID_INPUT
-        self._next_keepalive_t = t_s + self._keepalive_s
-        return self._rate_frame(t_s, None, self._idle_status)
-
-    def _reset_inputs(self) -> None:
-        self._last_pair_t = None
-        self.pairer.reset()
-        self.decoder.reset_counters()
-        self.estimator.reset()
-        self._counters.resets += 1
-
-    def _restart(self, t_s: float) -> list[CanFrame]:
-        """Time jumped (log concatenation, clock step): restart cleanly from ``t_s``."""
-        if self._last_pair_t is not None:
-            self._reset_inputs()
-        self._idle_status = RateStatus.INITIALISING
-        return self.start(t_s)
-
-    def _note_pair(self, t_s: float) -> None:
-        """Inputs are fresh at ``t_s``: the next keep-alive is due when they go stale."""
-        self._last_pair_t = t_s
-        self._t_safe = min(t_s + self._stale_s, self._t_limit)
-
-    def _clock(self, t: float) -> list[CanFrame]:
-        """The clock checks of a frame at ``t`` outside ``_last_t <= t < _t_safe``."""
-        last_t = self._last_t
-        # Time jumped (log concatenation, clock step): restart cleanly from here. Before the
-        # start that is the same as starting, and 0 <= t <= jump starts by way of advance().
-        if t >= last_t:
-            if t - last_t > self._jump_s:
-                return self._restart(t)
-            self._last_t = t
-        elif t < last_t - self._max_skew_s:
-            return self._restart(t)
-        due = min(self._keepalive_due(), self._next_diag_t)
-        if t >= due or not self._started:
-            return self.advance(t)
-        self._set_bounds(due)
-        return []
 
     # -- frames -----------------------------------------------------------------------
     def process(self, frame: CanFrame) -> list[CanFrame]:
@@ -403,7 +303,15 @@ class Pipeline:
         """The last BRAKE_RATE frame on shutdown: NOT_AVAILABLE."""
         return self._rate_frame(t_s, None, RateStatus.NOT_AVAILABLE)
 
-    # -- encoding ---------------------------------------------------------------------
+    # -- the clock's hooks: encoding, and forgetting the inputs ------------------------
+    def _reset_inputs(self) -> None:
+        """Forget the inputs' state: pairs, decoder counters, the estimator."""
+        self._last_pair_t = None
+        self.pairer.reset()
+        self.decoder.reset_counters()
+        self.estimator.reset()
+        self._counters.resets += 1
+
     def _rate_frame(self, t_s: float, estimate: Estimate | None, status: RateStatus) -> CanFrame:
         if estimate is None:
             data = self.rate_encoder.encode(None, None, status, None)
@@ -450,40 +358,6 @@ class Pipeline:
                 for payload in self.diag_encoder.encode(snapshot)]
 
 
-def _output_layout(db: Database, name: str, key: str) -> MessageLayout:
-    try:
-        return compile_message(db, name)
-    except DbcError as err:
-        raise ConfigError(key, str(err)) from err
-
-
 def _fmt(value: float | None, decimals: int) -> str:
     return "" if value is None else f"{value:.{decimals}f}"
 
-
-def _inputs(config: Config) -> list[InputConfig]:
-    can = config.can
-    return [inp for inp in (can.p_i, can.p_d, can.theta_i) if inp is not None]
-
-
-_QUANTITY = {"p_i": Quantity.P_I, "p_d": Quantity.P_D, "theta_i": Quantity.THETA_I}
-
-
-def _sensor_decoder(db: Database, inp: InputConfig) -> SensorDecoder:
-    key = f"can.inputs.{inp.name}"
-    try:
-        layout = compile_message(db, inp.message)
-        return SensorDecoder(
-            _QUANTITY[inp.name], layout, inp.signal, inp.counter_signal, inp.crc_signal,
-            inp.e2e, inp.data_id,
-        )
-    except (DbcError, ValueError) as err:
-        raise ConfigError(key, str(err)) from err
-
-
-def _frame_decoder(db: Database, config: Config) -> FrameDecoder:
-    decoders = [_sensor_decoder(db, inp) for inp in _inputs(config)]
-    try:
-        return FrameDecoder(decoders)
-    except ValueError as err:
-        raise ConfigError("can.inputs", str(err)) from err

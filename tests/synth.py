@@ -68,7 +68,7 @@ def stream(
     """PI at 1 kHz from T0, PD at 1 kHz shifted by ``pd_phase_s``; ``skip(t)`` drops frames."""
     pi_enc, pd_enc, _ = encoders()
     frames: list[CanFrame] = []
-    n = int(round(duration_s * 1000))
+    n = round(duration_s * 1000)
     for k in range(n):
         t = k * 1e-3
         if not skip(t):

@@ -1,4 +1,4 @@
-"""Tests for rtrate.logio: candump -L parsing and writing, python-can formats, id filter."""
+"""Tests for rtrate.logio and rtrate.candump: candump -L text, python-can formats, id filter."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rtrate.candump import _Bad, _parse_full, parse_line
 from rtrate.errors import LogFormatError, RtrateError
 from rtrate.frames import CanFrame
 from rtrate.logio import (
@@ -19,9 +20,6 @@ from rtrate.logio import (
     DropCount,
     LogReader,
     LogStats,
-    _Bad,
-    _parse,
-    _parse_full,
     format_candump_line,
     frame_problem,
     iter_log,
@@ -129,8 +127,8 @@ def test_line_forms(line: str, expected: CanFrame) -> None:
 @pytest.mark.parametrize("line", ["(1.5) ca\x1cn0 123#00", "(1.5) ca\u00a0n0 123#00",
                                   "(\u0661.5) can0 123#00"])
 def test_unicode_whitespace_and_digits_are_not_frames(line: str) -> None:
-    assert isinstance(_parse(line, 1, "x", None), BadLine)
-    assert isinstance(_parse(line, 1, "x", frozenset({0x123})), BadLine)
+    assert isinstance(parse_line(line, 1, "x", None), BadLine)
+    assert isinstance(parse_line(line, 1, "x", frozenset({0x123})), BadLine)
 
 
 @pytest.mark.parametrize("line", ["", "   ", "\n", "\r\n", "# a comment", "#(1.0) can0 123#00"])
@@ -586,13 +584,13 @@ def full_parser(line: str, id_filter: frozenset[int] | None) -> object:
 @given(st.one_of(st.text(max_size=200), NEAR_VALID),
        st.frozensets(st.sampled_from([0x123, 0x124, PD, 0x80]), max_size=3))
 def test_fast_paths_agree_with_the_full_parser(line: str, id_filter: frozenset[int]) -> None:
-    fast = _parse(line, 1, "x", None)
+    fast = parse_line(line, 1, "x", None)
     expected = full_parser(line, None)
     if isinstance(fast, BadLine):
         assert expected == ("bad", fast.reason)
     else:
         assert fast == expected
-    filtered = _parse(line, 1, "x", id_filter)
+    filtered = parse_line(line, 1, "x", id_filter)
     if isinstance(expected, CanFrame):
         keep = expected.is_error_frame or expected.arbitration_id in id_filter
         assert filtered == (expected if keep else full_parser(line, id_filter))

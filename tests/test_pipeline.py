@@ -112,7 +112,7 @@ def test_initialising_keepalive_before_the_first_pair() -> None:
 
 def test_diag_pages_every_100_ms_decode_with_cantools() -> None:
     frames = stream(0.25, lambda t: 200.0, lambda t: 1.0)
-    pipeline, out = run(frames)
+    _, out = run(frames)
     diag = [f for f in out if f.arbitration_id == DIAG_ID]
     assert [round(f.timestamp_s - T0, 4) for f in diag] == [0.1] * 4 + [0.2] * 4
     pages = [DIAG.decode(f.data, decode_choices=False) for f in diag]

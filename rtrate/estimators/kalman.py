@@ -1,6 +1,7 @@
 """Temperature-corrected rate estimator: an extended Kalman filter on the container.
 
-Filter (filterpy naming; the step itself is rtrate.estimators.ekf_core)::
+Filter (filterpy naming; the step is ekf_core.py, the start prior kalman_init.py and the
+health bits kalman_health.py)::
 
     x  (5,)   [p_i Pa, θ K, ln(h_i·S_i / W/K), θ_s K, θ_b K]   state (thermal_model.py)
     P  (5,5)  covariance of x
@@ -43,6 +44,20 @@ import numpy as np
 from rtrate.config import Config
 from rtrate.estimators.ekf_core import ContainerEKF
 from rtrate.estimators.kalman_config import KalmanConfig
+from rtrate.estimators.kalman_health import (
+    FilterGuard,
+    HealthRules,
+    health_of,
+    invalid_estimate,
+    measurement_ok,
+)
+from rtrate.estimators.kalman_init import (
+    RestartMemory,
+    initial_covariance,
+    ln_h_prior_var,
+    mismatch_variances,
+    restart_prior,
+)
 from rtrate.estimators.lagcomp import RateSmoother, lag_compensated_rate
 from rtrate.estimators.offset import PdOffsetEstimator
 from rtrate.estimators.pitime import RateHistory
@@ -56,40 +71,10 @@ from rtrate.estimators.thermal_model import (
     ContainerModel,
     chamber_drive,
 )
-from rtrate.physics import LAMINAR_REYNOLDS_LIMIT
-from rtrate.samples import (
-    HEALTH_CORRECTION_UNAVAILABLE,
-    HEALTH_FILTER_RESET,
-    HEALTH_LAMINAR_LIMIT,
-    HEALTH_OFFSET_AT_BOUND,
-    HEALTH_TEMP_SENSOR_USED,
-    Estimate,
-    Health,
-    Measurement,
-)
+from rtrate.samples import Estimate, Measurement
 
-_PD_SIGNAL_LIMIT_PA = 32255.0  # PD_Pressure range
-_PI_SIGNAL_LIMIT_PA = 1.2851e6  # PI_Pressure range
-_THETA_PLAUSIBLE_K = (150.0, 500.0)
 _SHIFT_ERROR = 0.05  # relative error of the PI-time shift ∫ṗ dt
 _NIS_ALPHA = 0.02  # EMA weight of the normalised innovation squared
-_NIS_DIVERGING = 6.0  # mean NIS above this: the filter does not fit the data
-_FLOOR_EVERY = 64  # steps between eigenvalue checks of P
-_GAP_HEATING_K_S = 200.0  # how fast unknown flow may heat or cool θ during a gap
-_DEGRADING = HEALTH_FILTER_RESET | HEALTH_CORRECTION_UNAVAILABLE | HEALTH_LAMINAR_LIMIT | HEALTH_OFFSET_AT_BOUND
-
-
-def measurement_ok(m: Measurement, min_p_i_pa: float) -> bool:
-    """Finite, within the signals' ranges, p_b > 0, and a plausible temperature reading."""
-    t, p_i, p_d = m.timestamp_s, m.p_i_pa, m.p_d_pa
-    if not (math.isfinite(t) and math.isfinite(p_i) and math.isfinite(p_d)):
-        return False
-    if not min_p_i_pa <= p_i <= _PI_SIGNAL_LIMIT_PA or abs(p_d) > _PD_SIGNAL_LIMIT_PA or p_i + p_d <= 0.0:
-        return False
-    if m.p_i_timestamp_s is not None and not math.isfinite(m.p_i_timestamp_s):
-        return False
-    th = m.theta_sensor_k
-    return th is None or (math.isfinite(th) and _THETA_PLAUSIBLE_K[0] <= th <= _THETA_PLAUSIBLE_K[1])
 
 
 class KalmanEstimator:
@@ -131,16 +116,12 @@ class KalmanEstimator:
             flow_error=kc.flow_model_error,
         )
         self._dpb_output = (config.estimator.rate_output or "dpb_dt") == "dpb_dt"
-        self._re_limit = min(dev.max_reynolds, LAMINAR_REYNOLDS_LIMIT)
-        self._pd_full_scale = dev.pd_full_scale_pa
+        self._health = HealthRules(config)
+        self._guard = FilterGuard(config)
         self._min_p_i = max(config.estimator.isothermal.min_p_i_pa, 1.0)
         self._max_skew_s = config.timing.max_skew_s
         self._k_ambient = self.model.rate_coefficient(self._theta_a)
         self._ln_h_nominal = math.log(dev.heat_transfer_w_k)
-        self._ln_h_range = (self._ln_h_nominal - math.log(kc.heat_transfer_ratio_limit),
-                            self._ln_h_nominal + math.log(kc.heat_transfer_ratio_limit))
-        self._theta_b_range = (self._theta_a - 80.0, self._theta_a + 150.0)
-        self._var_b_max = kc.chamber_temperature_max_sigma_k**2
         self._r_pi_base = kc.pi_noise_pa**2 + kc.pi_resolution_pa**2 / 12.0
         self._r_theta = kc.theta_sensor_noise_k**2
         self._var_pd = kc.pd_noise_pa**2
@@ -158,13 +139,8 @@ class KalmanEstimator:
         self.rejections = 0  # gated p_i samples
         self._initialised = False
         self._t = math.nan
-        self._memory: tuple[float, float, float, float, float] | None = None
+        self._memory: RestartMemory | None = None
         self.forget_calibration()
-
-    def _ln_h_prior_var(self) -> float:
-        # the variance of ln h: a relative uncertainty
-        kc = self._kc
-        return math.log1p(kc.heat_transfer_sigma_rel) ** 2 if kc.estimate_heat_transfer else 0.0
 
     # -- views for tests and tools --------------------------------------------------------
     @property
@@ -192,7 +168,8 @@ class KalmanEstimator:
             if ekf.finite():
                 self._ln_h_cal, self._ln_h_var_cal = x[I_H], P[I_H][I_H]
                 # (t, θ, var θ, θ_b, var θ_b): a prior for a restart shortly after
-                self._memory = (self._t, x[I_THETA], P[I_THETA][I_THETA], x[I_CHAMBER], P[I_CHAMBER][I_CHAMBER])
+                self._memory = RestartMemory(self._t, x[I_THETA], P[I_THETA][I_THETA], x[I_CHAMBER],
+                                             P[I_CHAMBER][I_CHAMBER])
             self._cold = False
         self._initialised = False
         ekf.set([0.0] * N_STATE, [[0.0] * N_STATE for _ in range(N_STATE)])
@@ -222,7 +199,7 @@ class KalmanEstimator:
         self.reset()
         self.offset.forget()
         self._ln_h_cal = self._ln_h_nominal
-        self._ln_h_var_cal = self._ln_h_prior_var()
+        self._ln_h_var_cal = ln_h_prior_var(self._kc)
         self._cold = True
         self._quiet_start = True  # no real flow seen since the cold start
         self._memory = None
@@ -230,17 +207,14 @@ class KalmanEstimator:
     def _start(self, m: Measurement, u: float) -> Estimate:
         kc = self._kc
         self._reset_pending = not self._cold
-        theta0, sigma, theta_b0, var_b = self._restart_prior(m)
-        var = sigma * sigma
+        theta0, sigma, theta_b0, var_b = restart_prior(
+            kc, self.model, self._theta_a, self._ln_h_cal, self._cold, self._memory,
+            m.timestamp_s, m.p_i_pa,
+        )
         self.ekf.set(
             [m.p_i_pa, theta0, self._ln_h_cal, theta0, theta_b0],
-            [
-                [self._r_pi_base, 0.0, 0.0, 0.0, 0.0],
-                [0.0, var, 0.0, 0.5 * var, 0.0],
-                [0.0, 0.0, max(self._ln_h_var_cal, 1e-12), 0.0, 0.0],
-                [0.0, 0.5 * var, 0.0, self._r_theta + var, 0.0],
-                [0.0, 0.0, 0.0, 0.0, var_b],
-            ],
+            initial_covariance(self._r_pi_base, sigma * sigma, self._ln_h_var_cal, self._r_theta,
+                               var_b),
         )
         self._initialised = True
         self._t = m.timestamp_s
@@ -254,31 +228,6 @@ class KalmanEstimator:
         self._history.restart(m.timestamp_s, lin[0])
         var_rate = self._var_pd * lin[9] ** 2
         return self._estimate(m, u, self.smoother.update(0.0, lin[0], var_rate))
-
-    def _restart_prior(self, m: Measurement) -> tuple[float, float, float, float]:
-        """(θ, σ_θ, θ_b, var θ_b) to start from: ambient, or relaxed from before a short gap.
-
-        Over a gap Δ the container gas relaxes towards θ_a with its thermal time constant
-        τ = m c_v/h = p_i V c_v/(R θ h), and unknown flow may have heated or cooled it by up
-        to about 200 K/s·Δ, which sets the prior's uncertainty (at most theta_reset_sigma_k).
-        """
-        kc = self._kc
-        theta_a = self._theta_a
-        var_b = kc.chamber_temperature_sigma_k**2
-        if self._cold:
-            return theta_a, kc.theta_init_sigma_k, theta_a, var_b
-        mem = self._memory
-        gap = m.timestamp_s - mem[0] if mem is not None else math.nan
-        if mem is None or not 0.0 < gap < 1.0:
-            return theta_a, kc.theta_reset_sigma_k, theta_a, var_b
-        _, theta, var_theta, theta_b, var_theta_b = mem
-        model = self.model
-        tau = m.p_i_pa * model.volume_m3 * model.cv / (model.r_gas * theta * math.exp(self._ln_h_cal))
-        theta0 = theta_a + (theta - theta_a) * math.exp(-gap / tau)
-        sigma = min(kc.theta_reset_sigma_k,
-                    math.sqrt(var_theta + (_GAP_HEATING_K_S * gap) ** 2 + kc.theta_init_sigma_k**2))
-        theta_b0 = theta_a + (theta_b - theta_a) * math.exp(-gap / model.chamber_lag_s)
-        return theta0, sigma, theta_b0, max(var_theta_b, var_b)
 
     def _reset_internal(self) -> None:
         self.resets += 1
@@ -401,66 +350,40 @@ class KalmanEstimator:
         dropped), not that of p_i: the mismatch is then explained by the thermal states,
         which keeps the container's mass balance, rather than by a jump of p_i.
         """
-        kc = self._kc
         self.mismatches += 1
         self._reset_pending = True
-        self.ekf.open_up({
-            I_THETA: kc.theta_reset_sigma_k**2,
-            I_H: max(self._ln_h_prior_var(), 1e-12),
-            I_CHAMBER: kc.chamber_temperature_sigma_k**2,
-        })
+        self.ekf.open_up(mismatch_variances(self._kc))
 
     def _condition(self) -> bool:
         """Keep x physical and P positive definite; False (and reset) if the filter diverged."""
-        ekf = self.ekf
-        ekf.clamp(I_H, *self._ln_h_range)
-        ekf.clamp(I_CHAMBER, *self._theta_b_range)
-        ekf.cap_variance(I_CHAMBER, self._var_b_max)  # θ_b unobserved for long
         self._steps += 1
-        P = ekf.P
-        if self._steps % _FLOOR_EVERY == 0 or min(P[0][0], P[1][1], P[2][2], P[3][3], P[4][4]) <= 0.0:
-            ekf.floor_eigenvalues()
-        x = ekf.x
-        lo, hi = _THETA_PLAUSIBLE_K
-        if not (lo < x[I_THETA] < hi and x[I_P] > 0.0 and x[I_SENSOR] > 0.0) or not ekf.finite():
+        if not self._guard.condition(self.ekf, self._steps):
             self._reset_internal()
             return False
         return True
 
     # -- output -------------------------------------------------------------------------
     def _estimate(self, m: Measurement, u: float, rate: float) -> Estimate:
-        kc = self._kc
         ekf = self.ekf
         x = ekf.x
         p_i, theta = x[I_P], x[I_THETA]
         reynolds = self.model.reynolds(self._g)
-        bits = 0
-        converged = (ekf.P[I_THETA][I_THETA] <= kc.theta_valid_sigma_k**2
-                     and self._sigma_rate <= kc.rate_valid_sigma_pa_s)
-        if self._reset_pending:
-            if converged:
-                self._reset_pending = False
-            else:
-                bits |= HEALTH_FILTER_RESET
-        if not converged or self._nis > _NIS_DIVERGING:
-            bits |= HEALTH_CORRECTION_UNAVAILABLE
-        if reynolds > self._re_limit or abs(m.p_d_pa) >= self._pd_full_scale:
-            bits |= HEALTH_LAMINAR_LIMIT
-        if self.offset.at_bound:
-            bits |= HEALTH_OFFSET_AT_BOUND
-        if m.timestamp_s - self._t_theta_ok <= 2.0 * kc.theta_sensor_period_s + 0.5:
-            bits |= HEALTH_TEMP_SENSOR_USED
-        if m.timestamp_s < self._warm_until:
-            health = Health.INITIALISING
-        else:
-            health = Health.DEGRADED if bits & _DEGRADING else Health.OK
+        rules = self._health
+        converged = rules.converged(ekf.P[I_THETA][I_THETA], self._sigma_rate)
+        if self._reset_pending and converged:
+            self._reset_pending = False
+        bits = rules.bits(
+            resetting=self._reset_pending, converged=converged, nis=self._nis,
+            reynolds=reynolds, p_d_pa=m.p_d_pa, offset_at_bound=self.offset.at_bound,
+            since_theta_ok_s=m.timestamp_s - self._t_theta_ok,
+        )
         return Estimate(
             timestamp_s=m.timestamp_s,
             rate_pa_s=rate,
             # p_b = p_i + p_d − b
             pressure_pa=p_i + u,
             temperature_k=theta,
-            health=health,
+            health=health_of(bits, m.timestamp_s, self._warm_until),
             reynolds=reynolds,
             # T = 1/(K p_i)  (eq. 15)
             time_constant_s=1.0 / (self.model.rate_coefficient(theta) * p_i),
@@ -473,15 +396,7 @@ class KalmanEstimator:
     def _invalid(self, m: Measurement) -> Estimate:
         x = self.ekf.x
         ok = self._initialised
-        return Estimate(
-            timestamp_s=m.timestamp_s,
-            rate_pa_s=math.nan,
-            pressure_pa=math.nan,
-            temperature_k=x[I_THETA] if ok else self._theta_a,
-            health=Health.DEGRADED,
-            reynolds=0.0,
-            time_constant_s=0.0,
-            health_bits=HEALTH_CORRECTION_UNAVAILABLE,
-            pd_offset_pa=self.offset.offset_pa,
-            heat_transfer_w_k=math.exp(x[I_H] if ok else self._ln_h_cal),
+        return invalid_estimate(
+            m.timestamp_s, x[I_THETA] if ok else self._theta_a,
+            math.exp(x[I_H] if ok else self._ln_h_cal), self.offset.offset_pa,
         )
