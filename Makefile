@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 
-.PHONY: test test-vcan demo demo-offline lint bench clean
+.PHONY: test test-vcan bench-vcan demo demo-offline lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,14 @@ test: $(STAMP)
 # qemu VM (tools/vcan-vm; kernel and initramfs cached under .cache/vcan-vm).
 test-vcan: $(STAMP)
 	tools/vcan-vm -- $(abspath $(BIN)/python) -m pytest tests/vcan -q -p no:cacheprovider
+
+# Latency and load of `rtrate run` on real SocketCAN (in the VM where the host has no CAN):
+# figures only, never a gate; about 8 minutes under emulation.
+bench-vcan: $(STAMP)
+	tools/vcan-vm --timeout 1200 -- $(abspath $(BIN)/python) bench/latency_vcan.py
+	tools/vcan-vm --timeout 1200 -- $(abspath $(BIN)/python) bench/latency_vcan.py --rate 250
+	tools/vcan-vm --timeout 1200 -- $(abspath $(BIN)/python) bench/load_vcan.py
+	tools/vcan-vm --timeout 1200 -- $(abspath $(BIN)/python) bench/load_vcan.py --sensor-rate 250 --other-rate 1250
 
 # The live main job: the daemon on python-can's virtual bus fed by a simulated sensor
 # ECU at real pace through one brake cycle, then accuracy against truth and a plot.
@@ -44,6 +52,8 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/replay_throughput.py
+	$(BIN)/python bench/kalman_step.py
+	$(BIN)/python bench/accuracy.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache .hypothesis

@@ -242,7 +242,9 @@ class LiveBus:
             raise BusFault.from_error(err, "recv", self.settings.channel) from err
         if msg is None:
             return None
-        if not (self.settings.kernel_filtered or msg.is_error_frame
+        # checked even behind kernel filters: python-can binds the socket before it installs
+        # them, so frames of other ids can slip in right after opening (one set lookup)
+        if not (msg.is_error_frame
                 or ((msg.arbitration_id << 1) | bool(msg.is_extended_id)) in self._keys):
             return None
         self.healthy = True

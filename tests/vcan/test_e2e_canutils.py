@@ -1,0 +1,824 @@
+"""End to end on real SocketCAN with real clients: canplayer feeds ``rtrate run``, candump records.
+
+Run with ``make test-vcan`` (inside the tools/vcan-vm VM where the host kernel has no CAN).
+
+What is compared, and why it proves live == replay
+---------------------------------------------------
+``rtrate simulate`` writes a sensor log (paper scenario, 2 s, with the simulator's
+unrelated vehicle traffic). ``canplayer`` plays it into the interface at its real pace while
+``rtrate run`` (a subprocess with a temporary config: socketcan, the vcan interface, the
+absolute DBC path) serves the interface. Three recorders listen on the same interface:
+
+* ``candump -L`` on the BRAKE_RATE and RTRATE_DIAG ids: what rtrate sent (the comparison's
+  "live" side);
+* a raw AF_CAN socket in this test on the PI/PD ids: the sensor frames exactly as the daemon
+  received them. The kernel stamps a frame once (at netif_rx) and every socket gets that
+  stamp, so this socket sees the daemon's receive timestamps; they are converted with the
+  daemon's own ``frame_from_message`` (python-can's ``seconds + ns * 1e-9``, rounded to 1 us),
+  which gives the daemon's pipeline times bit for bit;
+* ``candump -L`` on the PI/PD ids: a cross-check that the raw recorder lost nothing (the same
+  frames in the same order; candump's timestamps are the same stamps truncated to 1 us, so
+  they differ from the daemon's rounded ones by 0 or 1 us -- which is why candump's log is
+  not the replay input).
+
+``rtrate replay RECEIVED.log --start T`` then runs the pipeline over the received frames,
+starting its output clock at the ``T`` the daemon logged ("output clock started at T").
+The daemon's pipeline saw exactly these inputs: ``start(T)`` and then one ``process(frame)``
+per received frame in arrival order, plus idle-tick ``advance(now - hold_back)`` calls that
+emit only what a later ``process`` would have emitted in the same order (the daemon's tick
+rule). The pipeline is pure (time comes only from the frames and ``T``), so the frames rtrate
+sent must be, byte for byte -- ids, values, statuses, alive counters and CRCs -- the replay's
+output, followed only by what the idle ticks emitted after the last input (INVALID_INPUT
+keep-alives, DIAG pages) and the NOT_AVAILABLE frame of the orderly stop. Byte equality of the
+whole sequence (counters included) also proves no output frame was dropped or reordered, and
+the decoded values (cantools, dbc/rtrate.dbc) are therefore equal as well.
+
+T is logged to 1 us. In the rare case that a periodic frame's due time falls within a
+microsecond of a frame's timestamp, the unrounded start decides the order; the test then
+retries with starts within +-0.5 us of the logged one and says so (see ``_replay_outputs``).
+
+The flood variant plays the same log while cangen floods unrelated ids (29-bit ids, an
+11-bit id equal to the low bits of PI's id, a 29-bit id one bit off PI's) at the frame rate
+of a saturated 1 Mbit/s bus scaled like the sensor pace (SLOWDOWN, below): the daemon's
+receive count, its accepted count, DIAG page 1 (RxSensorFrames, RxRejected, LostFrames) and
+the replay equality must be unchanged. The flood starts after the daemon: python-can binds
+its socket before it installs the receive filters (python-can issues #1413, #1708), so a
+flood running while the daemon opens the bus puts a few unrelated frames into its queue;
+the daemon hands them to the pipeline (its software id check is skipped for socketcan) and
+their timestamps, older than the start, restart the pipeline's output clock.
+
+Pace: inside tools/vcan-vm (software emulation) the daemon cannot keep up with 2,000 sensor
+frames/s, so the log is played SLOWDOWN (default 4) times slower there; see ``_slowdown``.
+
+The link test takes the interface down and up during a run and checks the candump record:
+valid output before, INVALID_INPUT keep-alives, silence while down, the keep-alives again
+after the daemon's reopen, valid output when the sensors return, DIAG_BusReopens = 1.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import queue
+import re
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import pytest
+
+pytestmark = pytest.mark.vcan
+
+REPO = Path(__file__).resolve().parents[2]
+DBC = REPO / "dbc" / "rtrate.dbc"
+BUNDLED_CONFIG = REPO / "config" / "rtrate.yaml"
+
+PI_ID, PD_ID = 0x0CFF5080, 0x0CFF5181
+RATE_ID, DIAG_ID = 0x0CFF6090, 0x18FF6190
+SENSOR_IDS = (PI_ID, PD_ID)
+OUTPUT_IDS = (RATE_ID, DIAG_ID)
+RATE_DATA_ID, DIAG_DATA_ID = 0xFF60, 0xFF61
+VALID, DEGRADED, INVALID_INPUT, INITIALISING, NOT_AVAILABLE = 0, 1, 2, 3, 15
+
+# Emulated VMs are slow (Python start-up with numpy takes seconds): generous waits that
+# only bound a failure.
+START_TIMEOUT_S = 180.0
+WAIT_S = 60.0
+
+
+def _slowdown() -> float:
+    """Pace of the sensor log: 1 = real time (1 kHz PI and PD), k = k times slower.
+
+    ``$RTRATE_E2E_SLOWDOWN``; default 1 on a host whose kernel has CAN, 4 inside the
+    tools/vcan-vm VM: under software emulation (qemu TCG) the daemon handles only about
+    1,000 sensor frames/s with a whole CPU (python-can's recv and send dominate; with
+    bench/load_vcan.py at 2,000/s it lost about half), so at real pace its socket queue
+    overflows; at a quarter of the pace it needs about half a CPU and loses none. The log's
+    timestamps are stretched by k and the config's max_skew_s and stale_timeout_s with them,
+    so the pipeline sees the same pairing and staleness.
+    """
+    text = os.environ.get("RTRATE_E2E_SLOWDOWN", "")
+    if text:
+        return float(text)
+    return 4.0 if os.environ.get("RTRATE_VCAN_VM") == "1" else 1.0
+
+
+SLOWDOWN = _slowdown()
+
+CAN_EFF_FLAG = 0x80000000
+CAN_EFF_MASK = 0x1FFFFFFF
+CAN_FRAME = struct.Struct("=IB3x8s")
+SOL_CAN_RAW = getattr(socket, "SOL_CAN_RAW", 101)
+CAN_RAW_FILTER = getattr(socket, "CAN_RAW_FILTER", 1)
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+SO_RXQ_OVFL = 40
+SO_RCVBUFFORCE = 33
+TIMESPEC = struct.Struct("@ll")
+
+
+# -- small tools --------------------------------------------------------------------------
+def _tool(name: str) -> str:
+    path = shutil.which(name)
+    if path is None:
+        message = f"{name} not found (install can-utils)"
+        if os.environ.get("RTRATE_VCAN_REQUIRE", "") not in ("", "0"):
+            pytest.fail(message, pytrace=False)
+        pytest.skip(message)
+    return path
+
+
+def _ip() -> str:
+    if os.geteuid() != 0:
+        pytest.skip("needs root to take the interface down")
+    ip = shutil.which("ip") or shutil.which("ip", path="/usr/sbin:/sbin:/usr/bin:/bin")
+    if ip is None:
+        pytest.skip("ip(8) not found")
+    return ip
+
+
+def _rtrate_cmd() -> list[str]:
+    script = Path(sys.executable).with_name("rtrate")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "rtrate.cli"]
+
+
+def crc8_sae_j1850(data: bytes) -> int:
+    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, final XOR 0xFF."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+assert crc8_sae_j1850(b"123456789") == 0x4B
+
+
+def e2e_ok(data: bytes, data_id: int) -> bool:
+    return crc8_sae_j1850(bytes((data_id & 0xFF, data_id >> 8)) + data[:7]) == data[7]
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One CAN frame of a recording: timestamp (s), 29/11-bit id, payload."""
+
+    t: float
+    can_id: int
+    data: bytes
+
+    @property
+    def key(self) -> tuple[int, bytes]:
+        return self.can_id, self.data
+
+
+def parse_candump(path: Path) -> tuple[list[Frame], list[str]]:
+    """Frames of a ``candump -L`` log, and its DROPCOUNT/other non-frame lines."""
+    frames: list[Frame] = []
+    other: list[str] = []
+    for line in path.read_text(encoding="ascii", errors="replace").splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0].startswith("(") and "#" in parts[2]:
+            ident, _, payload = parts[2].partition("#")
+            frames.append(Frame(float(parts[0][1:-1]), int(ident, 16), bytes.fromhex(payload)))
+        elif line.strip():
+            other.append(line)
+    return frames, other
+
+
+def write_candump(path: Path, frames: list[Frame], channel: str) -> None:
+    with path.open("w", encoding="ascii") as out:
+        for f in frames:
+            out.write(f"({f.t:017.6f}) {channel} {f.can_id:08X}#{f.data.hex().upper()}\n")
+
+
+def rate_status(data: bytes) -> int:
+    return data[4] & 0x0F
+
+
+def diag_page(data: bytes) -> int:
+    return data[0] & 0x0F
+
+
+def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        time.sleep(0.01)
+
+
+def _receivers(iface: str, can_id: int) -> int:
+    """How many CAN_RAW receivers on ``iface`` have a filter on ``can_id`` (/proc/net/can)."""
+    count = 0
+    for name in ("rcvlist_all", "rcvlist_fil", "rcvlist_eff", "rcvlist_sff"):
+        try:
+            text = Path("/proc/net/can", name).read_text()
+        except OSError:
+            continue
+        for line in text.splitlines():
+            cols = line.split()
+            if len(cols) >= 3 and cols[0] == iface:
+                with contextlib.suppress(ValueError):
+                    if int(cols[1], 16) & CAN_EFF_MASK == can_id:
+                        count += 1
+    return count
+
+
+# -- processes ----------------------------------------------------------------------------
+class Candump:
+    """``candump -L -d -D IFACE,ID:MASK,...`` into a file; -D survives the link going down."""
+
+    def __init__(self, iface: str, ids: tuple[int, ...], path: Path) -> None:
+        self.path = path
+        before = _receivers(iface, ids[0])
+        spec = ",".join([iface] + [f"{i:08X}:{CAN_EFF_MASK:08X}" for i in ids])
+        self._out = path.open("wb")
+        self.proc = subprocess.Popen([_tool("candump"), "-L", "-d", "-D", spec], stdout=self._out,
+                                     stderr=subprocess.PIPE)
+        # bound once the kernel lists its filter (falls back to a pause without /proc/net/can)
+        deadline = time.monotonic() + 10.0
+        while _receivers(iface, ids[0]) <= before and time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.01)
+        assert self.proc.poll() is None, f"candump failed: {self._stop()}"
+
+    def _stop(self) -> str:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            _, err = self.proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            _, err = self.proc.communicate()
+        self._out.close()
+        return err.decode(errors="replace")
+
+    def stop(self) -> tuple[list[Frame], list[str]]:
+        err = self._stop()
+        frames, other = parse_candump(self.path)
+        # -D: "vcan0: interface down" is reported and candump goes on
+        return frames, other + [line for line in err.splitlines()
+                                if line.strip() and "interface down" not in line]
+
+
+class RawRecorder:
+    """A raw CAN socket in a thread: frames with the kernel receive stamp, as the daemon sees it.
+
+    ``Frame.t`` is the daemon's pipeline time of the frame: ``frame_from_message`` applied to
+    a message stamped as python-can's socketcan backend does (``seconds + nanoseconds *
+    1e-9``). The thread only stores what it reads (emulated CPUs are slow); conversion comes
+    at ``stop``. ``ENETDOWN`` (interface taken down) is counted and reading goes on.
+    """
+
+    def __init__(self, iface: str, ids: tuple[int, ...]) -> None:
+        self.iface = iface
+        self.drops = 0
+        self.netdown = 0
+        self.last_stale_s = 0.0  # kernel time of the latest INVALID_INPUT BRAKE_RATE frame
+        self._raw: list[tuple[int, int, int, bytes]] = []
+        self._stop = threading.Event()
+        sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        filters = b"".join(struct.pack("=II", i | CAN_EFF_FLAG, CAN_EFF_MASK | CAN_EFF_FLAG)
+                           for i in ids)
+        sock.setsockopt(SOL_CAN_RAW, CAN_RAW_FILTER, filters)
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 8 << 20)
+        except OSError:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+        sock.bind((iface,))
+        sock.settimeout(0.05)
+        self._sock = sock
+        self._thread = threading.Thread(target=self._run, name="raw-recorder", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        anc = socket.CMSG_SPACE(TIMESPEC.size) + socket.CMSG_SPACE(4)
+        rate_id = RATE_ID | CAN_EFF_FLAG
+        append = self._raw.append
+        recvmsg = self._sock.recvmsg
+        while not self._stop.is_set():
+            try:
+                raw, ancdata, _, _ = recvmsg(CAN_FRAME.size, anc)
+            except TimeoutError:
+                continue
+            except OSError as err:
+                if err.errno == errno.ENETDOWN:
+                    self.netdown += 1
+                    continue
+                raise
+            seconds = nanoseconds = -1
+            for level, kind, payload in ancdata:
+                if kind == SO_TIMESTAMPNS and level == socket.SOL_SOCKET:
+                    seconds, nanoseconds = TIMESPEC.unpack_from(payload)
+                elif kind == SO_RXQ_OVFL and level == socket.SOL_SOCKET:
+                    self.drops = struct.unpack_from("=I", payload)[0]
+            can_id, dlc, data = CAN_FRAME.unpack(raw)
+            append((seconds, nanoseconds, can_id, data[:dlc]))
+            if can_id == rate_id and data[4] & 0x0F == INVALID_INPUT:
+                self.last_stale_s = seconds + nanoseconds * 1e-9
+
+    def stop(self) -> list[Frame]:
+        self._stop.set()
+        self._thread.join(10)
+        self._sock.close()
+        import can
+
+        from rtrate.daemon.bus import frame_from_message
+
+        frames = []
+        for seconds, nanoseconds, can_id, data in self._raw:
+            assert seconds >= 0, "a frame without SO_TIMESTAMPNS"
+            msg = can.Message(timestamp=seconds + nanoseconds * 1e-9,
+                              arbitration_id=can_id & CAN_EFF_MASK, data=data,
+                              is_extended_id=bool(can_id & CAN_EFF_FLAG))
+            frame = frame_from_message(msg, self.iface)
+            frames.append(Frame(frame.timestamp_s, frame.arbitration_id, frame.data))
+        return frames
+
+
+class Daemon:
+    """``rtrate run --config FILE`` as a subprocess; its log lines collected by a thread."""
+
+    START = re.compile(r"output clock started at (\d+\.\d+)")
+
+    def __init__(self, config: Path, cwd: Path) -> None:
+        self.lines: list[str] = []
+        self._lines: queue.Queue[str] = queue.Queue()
+        self.proc = subprocess.Popen([*_rtrate_cmd(), "run", "--config", str(config)], cwd=cwd,
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE, text=True, bufsize=1)
+        self._reader = threading.Thread(target=self._read, args=(self.proc.stderr,), daemon=True)
+        self._reader.start()
+        try:
+            self.start_s = float(self.wait_for(self.START, START_TIMEOUT_S).group(1))
+        except BaseException:
+            self.stop()
+            raise
+
+    def _read(self, stream: IO[str]) -> None:
+        for line in stream:
+            self._lines.put(line.rstrip("\n"))
+        stream.close()
+
+    def _drain(self) -> None:
+        with contextlib.suppress(queue.Empty):
+            while True:
+                self.lines.append(self._lines.get_nowait())
+
+    def log(self) -> str:
+        self._drain()
+        return "\n".join(self.lines)
+
+    def wait_for(self, pattern: re.Pattern[str], timeout_s: float = WAIT_S,
+                 after: int = 0) -> re.Match[str]:
+        """The first log line from index ``after`` on that matches (fails on exit or timeout)."""
+        deadline = time.monotonic() + timeout_s
+        seen = after
+        while True:
+            self._drain()
+            for line in self.lines[seen:]:
+                match = pattern.search(line)
+                if match:
+                    return match
+            seen = max(seen, len(self.lines))
+            if self.proc.poll() is not None:
+                time.sleep(0.2)
+                self._drain()
+                pytest.fail(f"rtrate run exited ({self.proc.returncode}) before logging "
+                            f"{pattern.pattern!r}:\n{self.log()}", pytrace=False)
+            if time.monotonic() > deadline:
+                pytest.fail(f"rtrate run did not log {pattern.pattern!r} within {timeout_s:.0f} "
+                            f"s:\n{self.log()}", pytrace=False)
+            time.sleep(0.02)
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            rc = self.proc.wait(WAIT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = self.proc.wait()
+        self._reader.join(10)
+        self._drain()
+        return rc
+
+
+STOPPED = re.compile(r"stopped \(.*?\): (?P<status>\w+); bus \S+ (?:up|DOWN); rx (?P<rx>\d+) "
+                     r"frames \((?P<ok>\d+) sensor ok\), tx (?P<tx>\d+); faults: error frames "
+                     r"(?P<err>\d+), bus (?P<bus>\d+), rx (?P<rxerr>\d+), tx dropped "
+                     r"(?P<dropped>\d+), reopens (?P<reopens>\d+)")
+
+
+def write_config(path: Path, iface: str) -> Path:
+    """The bundled config on socketcan/``iface`` with the absolute DBC path.
+
+    ``timing.timestamp_jump_s`` goes from 1 to 5 s: the pipeline restarts when a frame comes
+    more than that after the previous one (or the start), and ``replay --start`` cannot
+    reproduce the idle ticks' keep-alives across such a restart; in an emulated VM the
+    first frame may come more than 1 s after the daemon's start. ``max_skew_s`` and
+    ``stale_timeout_s`` are multiplied by SLOWDOWN, as the log's time is. Nothing else changes.
+    """
+    text = BUNDLED_CONFIG.read_text(encoding="utf-8")
+    for key, value in (("interface", "socketcan"), ("channel", iface), ("dbc", str(DBC)),
+                       ("timestamp_jump_s", "5.0")):
+        text = _set_key(text, key, lambda _old, v=value: v)
+    for key in ("max_skew_s", "stale_timeout_s"):
+        text = _set_key(text, key, lambda old: repr(float(old) * SLOWDOWN))
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _set_key(text: str, key: str, value: Callable[[str], str]) -> str:
+    pattern = re.compile(rf"^(\s*{key}:\s*)(\S+)", re.MULTILINE)
+    new, count = pattern.subn(lambda m: m.group(1) + value(m.group(2)), text)
+    assert count == 1, f"config/rtrate.yaml changed: {count} lines set {key}"
+    return new
+
+
+def canplayer(log: Path, iface: str) -> subprocess.CompletedProcess[str]:
+    """Play ``log`` (recorded on can0) into ``iface`` at its real pace; wait for the end."""
+    return subprocess.run([_tool("canplayer"), "-I", str(log), f"{iface}=can0"],
+                          capture_output=True, text=True, timeout=WAIT_S, check=False)
+
+
+def can_tx_frames() -> int | None:
+    """Frames sent on all CAN interfaces since boot (/proc/net/can/stats TXF), or None."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/net/can/stats").read_text().splitlines():
+            if "(TXF)" in line:
+                return int(line.split()[0])
+    return None
+
+
+@contextlib.contextmanager
+def flood(iface: str) -> Iterator[None]:
+    """cangen floods of unrelated ids: 5,000/SLOWDOWN frames/s nominal (at SLOWDOWN 1 the
+    frame rate of a saturated 1 Mbit/s bus, scaled like the sensor pace otherwise).
+
+    29-bit ids counting up from 0 (4 per burst), the 11-bit id 0x080 (PI_SENSOR's low 11
+    bits) and the 29-bit id 0x1CFF5080 (PI_SENSOR's with bit 28 set), 8 random bytes. The
+    generators run at nice 19: they stand for other ECUs on the bus, whose traffic costs the
+    gateway interrupt time but none of its processes' CPU time.
+    """
+    cangen = _tool("cangen")
+    k = SLOWDOWN
+    specs = (["-e", "-I", "i", "-c", "4", "-g", f"{k:g}"],
+             ["-I", "080", "-c", "1", "-g", f"{2 * k:g}"],
+             ["-e", "-I", "1CFF5080", "-c", "1", "-g", f"{2 * k:g}"])
+    nice = shutil.which("nice")
+    prefix = [nice, "-n", "19"] if nice else []
+    procs = [subprocess.Popen([*prefix, cangen, iface, "-L", "8", "-D", "r", "-i", *spec],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+             for spec in specs]
+    try:
+        time.sleep(0.2)
+        for proc in procs:
+            assert proc.poll() is None, f"cangen failed: {proc.communicate()[1]!r}"
+        yield
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            proc.communicate(timeout=10)
+
+
+# -- fixtures -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SensorLog:
+    path: Path  # the simulator's log, timestamps stretched by SLOWDOWN
+    sensor_frames: int
+    lines: list[str]  # its lines
+
+
+@pytest.fixture(scope="module")
+def sensor_log(tmp_path_factory: pytest.TempPathFactory) -> SensorLog:
+    """``rtrate simulate`` of the paper scenario (2 s, PI/PD at 1 kHz, unrelated traffic)."""
+    out = tmp_path_factory.mktemp("e2e-sim")
+    log = out / "paper.log"
+    proc = subprocess.run([*_rtrate_cmd(), "simulate", "--scenario", "paper", "--seed", "3",
+                           "--output", str(log), "--truth", str(out / "truth.csv")],
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode == 0, proc.stderr
+    frames, _ = parse_candump(log)
+    sensor = sum(1 for f in frames if f.can_id in SENSOR_IDS)
+    assert sensor > 3000, f"unexpected simulator log: {sensor} sensor frames"
+    t0 = frames[0].t
+    lines = []
+    for line in log.read_text(encoding="ascii").splitlines():
+        stamp, _, rest = line.partition(" ")
+        if stamp.startswith("("):
+            lines.append(f"({t0 + (float(stamp[1:-1]) - t0) * SLOWDOWN:017.6f}) {rest}")
+    paced = out / "paced.log"
+    paced.write_text("".join(line + "\n" for line in lines), encoding="ascii")
+    return SensorLog(paced, sensor, lines)
+
+
+# -- the comparison -----------------------------------------------------------------------
+@dataclass
+class Replay:
+    frames: list[Frame]
+    sensor_frames: int
+    accepted: int
+    unpaired: int  # PD samples with no PI sample within max_skew: no BRAKE_RATE frame
+    estimates: int  # CSV rows with a p_d: BRAKE_RATE frames caused by a PD sample
+    start_s: float
+    summary: str
+
+
+REPLAY_SUMMARY = re.compile(r"sensor frames\s+(\d+) \((\d+) accepted\)")
+REPLAY_UNPAIRED = re.compile(r"unpaired_pd\s+(\d+)")
+
+
+def _run_replay(received: Path, config: Path, start: str, out: Path) -> Replay:
+    csv = out.with_suffix(".csv")
+    proc = subprocess.run([*_rtrate_cmd(), "replay", str(received), "--config", str(config),
+                           "--start", start, "--output", str(out), "--csv", str(csv)],
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode == 0, proc.stderr
+    match = REPLAY_SUMMARY.search(proc.stdout)
+    assert match, proc.stdout
+    unpaired = REPLAY_UNPAIRED.search(proc.stdout)
+    frames, other = parse_candump(out)
+    assert not other, other
+    rows = csv.read_text(encoding="ascii").splitlines()[1:]
+    estimates = sum(1 for row in rows if row.split(",")[2])  # p_d_kpa set: caused by a PD
+    return Replay(frames, int(match.group(1)), int(match.group(2)),
+                  int(unpaired.group(1)) if unpaired else 0, estimates, float(start), proc.stdout)
+
+
+def _pipeline_outputs(received: list[Frame], start_s: float, config: Path) -> list[tuple[int, bytes]]:
+    """The outputs of rtrate's pipeline for ``received`` from ``start_s`` (replay's loop)."""
+    from rtrate.config import load_config
+    from rtrate.frames import CanFrame
+    from rtrate.pipeline import Pipeline
+
+    pipeline = Pipeline(load_config(config))
+    out = pipeline.start(start_s)
+    for f in received:
+        out.extend(pipeline.process(CanFrame(f.t, f.can_id, f.data, True, "can0")))
+    return [(o.arbitration_id, o.data) for o in out]
+
+
+def _replay_outputs(received: list[Frame], received_log: Path, start_text: str, config: Path,
+                    live: list[Frame], tmp: Path) -> Replay:
+    """``rtrate replay --start T`` of the received frames; on a mismatch at the logged
+    (1 us) start, the start within +-0.5 us for which the pipeline reproduces the live output
+    (the order of a periodic frame due within 1 us of a frame's timestamp depends on it)."""
+    replay = _run_replay(received_log, config, start_text, tmp / "replay.log")
+    live_keys = [f.key for f in live]
+    if live_keys[:len(replay.frames)] == [f.key for f in replay.frames]:
+        return replay
+    logged = float(start_text)
+    for step in (1, -1, 2, -2, 3, -3, 4, -4, 5, -5):
+        start = logged + step * 1e-7
+        keys = _pipeline_outputs(received, start, config)
+        if live_keys[:len(keys)] == keys:
+            print(f"live output matched with the start at {step * 0.1:+.1f} us from the logged "
+                  f"{start_text} (the daemon logs its start rounded to 1 us)")
+            return _run_replay(received_log, config, repr(start), tmp / "replay.log")
+    return replay
+
+
+def _first_difference(live: list[Frame], replay: list[Frame]) -> str:
+    for i, (a, b) in enumerate(zip(live, replay, strict=False)):
+        if a.key != b.key:
+            lo = max(0, i - 3)
+            return "\n".join(
+                [f"first difference at output {i} of {len(replay)}:"]
+                + [f"  live   {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in live[lo:i + 4]]
+                + [f"  replay {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in replay[lo:i + 4]])
+    return f"live has {len(live)} frames, replay {len(replay)}"
+
+
+def _losses(live: list[Frame], received: list[Frame], log: str) -> str:
+    """When the daemon lost frames: DIAG page 1 per 100 ms against what the bus carried."""
+    rows = []
+    prev_rx = prev_lost = None
+    for f in live:
+        if f.can_id != DIAG_ID or diag_page(f.data) != 1:
+            continue
+        rx, lost = f.data[1] | f.data[2] << 8, f.data[5]
+        on_bus = sum(1 for r in received if r.t <= f.t)
+        if prev_rx is not None and (rx - prev_rx, lost - prev_lost) != (0, 0):
+            rows.append(f"  t={f.t:.3f} RxSensorFrames {rx} (+{rx - prev_rx}) LostFrames {lost} "
+                        f"on the bus so far {on_bus}")
+        prev_rx, prev_lost = rx, lost
+    return (f"the daemon lost sensor frames (kernel receive queue overflow: it did not keep "
+            f"up):\n{log}\nDIAG page 1 over the run:\n" + "\n".join(rows[-60:]))
+
+
+def _decode(db: Any, frames: list[Frame]) -> list[dict[str, Any]]:
+    return [db.decode_message(f.can_id, f.data, decode_choices=False) for f in frames]
+
+
+def _check_e2e(frames: list[Frame]) -> None:
+    """Alive counters +1 mod 16 per message and CRCs right: nothing lost, nothing altered."""
+    for can_id, data_id in ((RATE_ID, RATE_DATA_ID), (DIAG_ID, DIAG_DATA_ID)):
+        mine = [f for f in frames if f.can_id == can_id]
+        assert mine, f"no {can_id:08X} frames"
+        assert all(e2e_ok(f.data, data_id) for f in mine), f"CRC error in {can_id:08X}"
+        counters = [f.data[6] & 0x0F for f in mine]
+        gaps = [i for i in range(1, len(counters)) if counters[i] != (counters[i - 1] + 1) % 16]
+        assert not gaps, f"{can_id:08X}: alive counter gaps at {gaps[:5]} (frames lost?)"
+
+
+def _last_diag(frames: list[Frame], db: Any, page: int) -> dict[str, Any]:
+    pages = [f for f in frames if f.can_id == DIAG_ID and diag_page(f.data) == page]
+    assert pages, f"no DIAG page {page}"
+    return db.decode_message(DIAG_ID, pages[-1].data, decode_choices=False)
+
+
+def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: bool) -> None:
+    import cantools
+
+    db = cantools.database.load_file(str(DBC))
+    config = write_config(tmp_path / "rtrate.yaml", iface)
+    out_dump = Candump(iface, OUTPUT_IDS, tmp_path / "live_out.log")
+    in_dump = Candump(iface, SENSOR_IDS, tmp_path / "live_in_candump.log")
+    recorder = RawRecorder(iface, (*SENSOR_IDS, RATE_ID))
+    daemon: Daemon | None = None
+    try:
+        daemon = Daemon(config, tmp_path)
+        # The flood starts once the daemon is up: python-can binds its socket before it sets
+        # the receive filters, so frames sent in between reach the daemon unfiltered (a few
+        # of a flood; see the module docstring) -- that open-time race is not this test's.
+        with flood(iface) if with_flood else contextlib.nullcontext():
+            tx_before, play_start = can_tx_frames(), time.monotonic()
+            played = canplayer(sensor_log.path, iface)
+            assert played.returncode == 0, played.stderr
+            tx_after, play_s = can_tx_frames(), time.monotonic() - play_start
+            end = time.time()
+        # The daemon has handled the last input once its stale keep-alive is out.
+        wait_until(lambda: recorder.last_stale_s > end,
+                   "the INVALID_INPUT keep-alive after the last sensor frame")
+        time.sleep(0.1)
+        rc = daemon.stop()
+    finally:
+        if daemon is not None:
+            daemon.stop()
+        raw = recorder.stop()
+        live, live_other = out_dump.stop()
+        dumped_in, in_other = in_dump.stop()
+    log = daemon.log()
+    assert rc == 0, f"rtrate run exited {rc}:\n{log}"
+    assert not live_other and not in_other, (live_other, in_other)  # no DROPCOUNT, no errors
+    assert recorder.drops == 0, f"raw recorder: {recorder.drops} frames dropped by the kernel"
+
+    received = [f for f in raw if f.can_id in SENSOR_IDS]
+    raw_out = [f for f in raw if f.can_id == RATE_ID]
+    # The raw recorder and candump saw the same sensor frames; their stamps agree to the
+    # microsecond (candump truncates the kernel's stamp, the daemon rounds it).
+    assert [f.key for f in dumped_in] == [f.key for f in received]
+    offsets = [round((a.t - b.t) * 1e6) for a, b in zip(received, dumped_in, strict=True)]
+    assert set(offsets) <= {0, 1}, sorted(set(offsets))
+    # candump and the raw socket saw the same BRAKE_RATE frames
+    assert [f.key for f in raw_out] == [f.key for f in live if f.can_id == RATE_ID]
+    assert len(received) == sensor_log.sensor_frames, "canplayer did not deliver every frame"
+
+    # The daemon received exactly the sensor frames: the kernel filters kept the rest out
+    # (the simulator's unrelated traffic and, with_flood, cangen's), and it lost none.
+    stopped = STOPPED.search(log)
+    assert stopped, log
+    assert int(stopped["rx"]) == len(received), _losses(live, received, log)
+    assert int(stopped["dropped"]) == 0 and int(stopped["bus"]) == 0, log
+    assert int(stopped["tx"]) == len(live), "candump did not record every frame rtrate sent"
+
+    received_log = tmp_path / "received.log"
+    write_candump(received_log, received, "can0")
+    start_text = Daemon.START.search(log).group(1)  # type: ignore[union-attr]
+    replay = _replay_outputs(received, received_log, start_text, config, live, tmp_path)
+    n = len(replay.frames)
+    assert [f.key for f in live[:n]] == [f.key for f in replay.frames], \
+        _first_difference(live, replay.frames)
+    # The same, decoded with cantools: values and statuses, frame by frame.
+    assert _decode(db, live[:n]) == _decode(db, replay.frames)
+
+    tail = live[n:]
+    assert tail and tail[-1].can_id == RATE_ID and rate_status(tail[-1].data) == NOT_AVAILABLE
+    assert {rate_status(f.data) for f in tail[:-1] if f.can_id == RATE_ID} == {INVALID_INPUT}
+    _check_e2e(live)
+
+    # One BRAKE_RATE frame per PD sample (paired with a PI sample within max_skew).
+    statuses = Counter(rate_status(f.data) for f in live if f.can_id == RATE_ID)
+    pd_frames = sum(1 for f in received if f.can_id == PD_ID)
+    assert replay.estimates == pd_frames - replay.unpaired, replay.summary
+    assert statuses[VALID] + statuses[DEGRADED] > pd_frames // 2, statuses
+    assert int(stopped["ok"]) == replay.accepted
+    assert replay.sensor_frames == len(received)
+    rx = _last_diag(live, db, 1)
+    assert rx["DIAG_RxSensorFrames"] == replay.accepted % 64000
+    assert rx["DIAG_LostFrames"] == 0 and rx["DIAG_RxRejected"] == 0
+    bus_rate = ""
+    if tx_before is not None and tx_after is not None:
+        bus_rate = f"; {(tx_after - tx_before) / play_s:.0f} frames/s on the bus while playing"
+    print(f"\nlive == replay{' under a flood' if with_flood else ''}: {n} frames; "
+          f"{replay.estimates} BRAKE_RATE estimates for {pd_frames} PD frames ({replay.unpaired} "
+          f"unpaired); statuses {dict(sorted(statuses.items()))}; tail {len(tail)}; pace 1/{SLOWDOWN:g}; "
+          f"first sensor frame {received[0].t - replay.start_s:.3f} s after the start{bus_rate}")
+
+
+# -- the tests ----------------------------------------------------------------------------
+def test_canplayer_into_rtrate_run_equals_replay_of_the_received_frames(
+        sensor_log: SensorLog, vcan_channel: str, tmp_path: Path) -> None:
+    _live_run(sensor_log, vcan_channel, tmp_path, with_flood=False)
+
+
+def test_flood_of_unrelated_ids_is_kept_out_and_changes_nothing(
+        sensor_log: SensorLog, vcan_channel: str, tmp_path: Path) -> None:
+    _live_run(sensor_log, vcan_channel, tmp_path, with_flood=True)
+
+
+def test_link_down_and_up_during_a_run_is_survived(
+        sensor_log: SensorLog, vcan_channel: str, tmp_path: Path) -> None:
+    import cantools
+
+    ip = _ip()
+    db = cantools.database.load_file(str(DBC))
+    iface = vcan_channel
+    # The log in two parts: canplayer ends at ENETDOWN, so it plays one before, one after.
+    frames_lines = [ln for ln in sensor_log.lines if ln.startswith("(")]
+    t0 = float(frames_lines[0].split()[0][1:-1])
+    part1, part2 = tmp_path / "part1.log", tmp_path / "part2.log"
+    part1.write_text("".join(ln + "\n" for ln in frames_lines
+                             if float(ln.split()[0][1:-1]) < t0 + 0.6 * SLOWDOWN), encoding="ascii")
+    part2.write_text("".join(ln + "\n" for ln in frames_lines
+                             if float(ln.split()[0][1:-1]) >= t0 + 0.6 * SLOWDOWN), encoding="ascii")
+    config = write_config(tmp_path / "rtrate.yaml", iface)
+    dump = Candump(iface, OUTPUT_IDS, tmp_path / "live_out.log")
+    recorder = RawRecorder(iface, OUTPUT_IDS)
+    daemon: Daemon | None = None
+    marks: dict[str, float] = {}
+    try:
+        daemon = Daemon(config, tmp_path)
+        assert canplayer(part1, iface).returncode == 0
+        time.sleep(0.3)  # the inputs go stale: INVALID_INPUT keep-alives every 10 ms
+        marks["down_start"] = time.time()
+        subprocess.run([ip, "link", "set", "down", "dev", iface], check=True, timeout=30)
+        marks["down_done"] = time.time()
+        try:
+            daemon.wait_for(re.compile(r"CAN bus fault: .*bus closed"))
+            time.sleep(0.6)  # reopen attempts fail while down, backing off
+        finally:
+            marks["up_start"] = time.time()
+            subprocess.run([ip, "link", "set", "up", "dev", iface], check=True, timeout=30)
+        daemon.wait_for(re.compile(r"CAN bus \S+ reopened after"))
+        marks["reopened"] = time.time()
+        time.sleep(0.3)  # keep-alives again
+        marks["part2"] = time.time()
+        assert canplayer(part2, iface).returncode == 0
+        time.sleep(0.2)
+        rc = daemon.stop()
+    finally:
+        if daemon is not None:
+            daemon.stop()
+        subprocess.run([ip, "link", "set", "up", "dev", iface], check=False, timeout=30)
+        raw = recorder.stop()
+        live, other = dump.stop()
+    log = daemon.log()
+    assert rc == 0, log
+    assert not other, other
+    assert [f.key for f in raw] == [f.key for f in live]
+    assert recorder.netdown >= 1  # the raw socket saw the interface go down
+
+    rate = [f for f in live if f.can_id == RATE_ID]
+    before = [f for f in live if f.t < marks["down_start"]]
+    during = [f for f in live if marks["down_done"] < f.t < marks["up_start"]]
+    after = [f for f in live if f.t > marks["up_start"]]
+    s_before = [rate_status(f.data) for f in before if f.can_id == RATE_ID]
+    assert VALID in s_before and s_before[-1] == INVALID_INPUT, s_before[-5:]
+    assert s_before.count(INVALID_INPUT) >= 10, "keep-alives every 10 ms once the inputs are stale"
+    assert not during, f"{len(during)} frames on the bus while the interface was down"
+    resumed = [rate_status(f.data) for f in after if f.can_id == RATE_ID and f.t < marks["part2"]]
+    assert len(resumed) >= 10 and set(resumed) == {INVALID_INPUT}, resumed
+    gap = after[0].t - before[-1].t
+    assert gap > marks["up_start"] - marks["down_done"], gap
+    later = [rate_status(f.data) for f in after if f.can_id == RATE_ID and f.t >= marks["part2"]]
+    assert VALID in later and later[-1] == NOT_AVAILABLE, later[-5:]
+    # E2E intact on each side; the frames produced while down were dropped (counter gap).
+    for part in (before, after):
+        _check_e2e(part)
+    bus = _last_diag(live, db, 2)
+    assert bus["DIAG_BusReopens"] == 1 and bus["DIAG_TxDropped"] >= 1, bus
+    stopped = STOPPED.search(log)
+    assert stopped, log
+    assert int(stopped["reopens"]) == 1 and int(stopped["bus"]) >= 1, log
+    assert int(stopped["tx"]) == len(live), "candump did not record every frame rtrate sent"
+    print(f"link down {marks['up_start'] - marks['down_done']:.2f} s; reopened "
+          f"{marks['reopened'] - marks['up_start']:.2f} s after up; {len(rate)} BRAKE_RATE "
+          f"frames ({len(before)} frames before, {len(after)} after); silent on the bus for "
+          f"{gap:.2f} s; tx dropped while down {stopped['dropped']}")
