@@ -817,7 +817,10 @@ def test_link_down_and_up_during_a_run_is_survived(
     stopped = STOPPED.search(log)
     assert stopped, log
     assert int(stopped["reopens"]) == 1 and int(stopped["bus"]) >= 1, log
-    assert int(stopped["tx"]) == len(live), "candump did not record every frame rtrate sent"
+    # A frame whose write the kernel accepted just as the link went down is counted as sent
+    # but never looped back to candump: at most that one frame may be missing.
+    assert 0 <= int(stopped["tx"]) - len(live) <= 1, (
+        f"candump recorded {len(live)} of the {stopped['tx']} frames rtrate sent")
     print(f"link down {marks['up_start'] - marks['down_done']:.2f} s; reopened "
           f"{marks['reopened'] - marks['up_start']:.2f} s after up; {len(rate)} BRAKE_RATE "
           f"frames ({len(before)} frames before, {len(after)} after); silent on the bus for "
