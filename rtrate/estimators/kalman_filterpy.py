@@ -18,6 +18,7 @@ linear, so its update equals the EKF's up to the prior.
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
@@ -59,7 +60,7 @@ def transition(core: ContainerEKF, dt: float, ua: float, ub: float) -> tuple[np.
     return f, q, b
 
 
-class _NumpyCore(ContainerEKF):
+class _NumpyCore(ContainerEKF, ABC):
     """Shared parts: x and P kept as lists (the estimator's interface), numpy inside."""
 
     def predict(self, dt: float, u0: float, u1: float, du_transient: float = 0.0) -> None:
@@ -70,8 +71,9 @@ class _NumpyCore(ContainerEKF):
         for i in range(n):
             self._numpy_step(dt / n, u0 + (u1 - u0) * i / n, u0 + (u1 - u0) * (i + 1) / n, 0.0)
 
+    @abstractmethod
     def _numpy_step(self, dt: float, ua: float, ub: float, du_transient: float) -> None:
-        raise NotImplementedError
+        """One prediction of at most the nominal sample step: filterpy's EKF or UKF."""
 
     def _joseph(self, i: int, nu: float, r_var: float, s: float, frozen: tuple[int, ...]) -> None:
         p = np.array(self.P)
