@@ -47,7 +47,8 @@ demo-offline: $(STAMP)
 	$(BIN)/rtrate plot $(OUT)/paper_rtrate.csv $(OUT)/paper_truth.csv --output $(OUT)/paper.png
 
 lint: $(STAMP)
-	$(BIN)/python -m ruff check rtrate tests bench || true
+	$(BIN)/python -m pip install --quiet -e '.[lint]'
+	$(BIN)/python -m ruff check rtrate tests bench
 	$(BIN)/python -m mypy rtrate
 
 bench: $(STAMP)
