@@ -10,11 +10,11 @@ per bit), once per estimator:
                   θ_a) fed with the simulator's TRUE θ_i, dθ_i/dt and p_d offset, with the
                   Kalman estimator's lag compensation and rate smoother: the bound of what a
                   perfect temperature estimate gives
-    kalman        rtrate.estimators.kalman (TI_SENSOR not used)
+    kalman        rtrate.estimators.kalman.estimator (TI_SENSOR not used)
     kalman+TI     the same with the TI_SENSOR configured (when the scenario has one)
 
 Errors are taken at each BRAKE_RATE frame's timestamp against the truth interpolated there
-(rtrate.evaluate), in % of the scenario's peak |dp_b/dt| outside the switching transients;
+(rtrate.analysis.evaluate), in % of the scenario's peak |dp_b/dt| outside the switching transients;
 "masked" leaves out the 5 ms after each valve switching. Availability is the share of
 estimate frames (one per paired PD sample) that are VALID or DEGRADED.
 
@@ -34,16 +34,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from rtrate.config import BUNDLED_CONFIG_PATH, Config, load_config
+from rtrate.analysis.evaluate import Accuracy, Estimates, Truth, accuracy
+from rtrate.config.model import BUNDLED_CONFIG_PATH, Config, load_config
 from rtrate.estimators.base import Estimator
+from rtrate.estimators.kalman.model import ContainerModel
 from rtrate.estimators.lagcomp import RateSmoother, lag_compensated_rate
-from rtrate.estimators.thermal_model import ContainerModel
-from rtrate.evaluate import Accuracy, Estimates, Truth, accuracy
 from rtrate.physics import Tube
-from rtrate.pipeline import Pipeline
-from rtrate.samples import Estimate, Health, Measurement, RateStatus
+from rtrate.pipeline.pipeline import Pipeline
 from rtrate.sim.scenarios import load_scenario
 from rtrate.sim.simulation import SimResult, nominal_device, simulate
+from rtrate.values import Estimate, Health, Measurement, RateStatus
 
 # (label, bundled scenario, overrides)
 SCENARIOS: list[tuple[str, str, tuple[str, ...]]] = [
@@ -81,7 +81,7 @@ def scenario_config(base: Config, result: SimResult, kind: str, *, theta_sensor:
     )
     can = base.can
     if theta_sensor and can.theta_i is None:
-        from rtrate.config import InputConfig
+        from rtrate.config.model import InputConfig
 
         can = dataclasses.replace(can, theta_i=InputConfig(
             "theta_i", "TI_SENSOR", "TI_Temperature", "TI_Counter", "TI_CRC", True, 0xFF52))
@@ -186,7 +186,7 @@ def published(config: Config, result: SimResult, estimator: Estimator | None = N
 
 
 def truth_of(result: SimResult) -> Truth:
-    """rtrate.evaluate's truth table of a simulation."""
+    """rtrate.analysis.evaluate's truth table of a simulation."""
     tr = result.truth
     return Truth(tr.t_s, tr.dpb_dt_pa_s, tr.dpi_dt_pa_s, tr.p_b_pa, tr.theta_i_k,
                  np.asarray(result.switch_times_s))

@@ -3,7 +3,7 @@
 Measurements come from a simulated log (``rtrate.sim``) through the pipeline's decoder
 and pairing, so the estimator sees exactly what ``rtrate replay`` gives it. Timed:
 
-    lean          KalmanEstimator (plain-float EKF step, rtrate.estimators.ekf_core)
+    lean          KalmanEstimator (plain-float EKF step, rtrate.estimators.kalman.core)
     filterpy-ekf  the same filter with filterpy's ExtendedKalmanFilter doing the matrix work
     filterpy-ukf  the same model as an UnscentedKalmanFilter (filterpy, Merwe sigma points)
     parts         the lean step's pieces, and filterpy's bare predict()+update() on fixed
@@ -33,13 +33,13 @@ sys.path.insert(0, str(ROOT / "bench"))
 import accuracy as acc_bench
 from filterpy.kalman import ExtendedKalmanFilter
 
-from rtrate.config import BUNDLED_CONFIG_PATH, Config, load_config
-from rtrate.estimators.kalman import KalmanEstimator
-from rtrate.evaluate import accuracy
-from rtrate.pipeline import Pipeline
-from rtrate.samples import Measurement
+from rtrate.analysis.evaluate import accuracy
+from rtrate.config.model import BUNDLED_CONFIG_PATH, Config, load_config
+from rtrate.estimators.kalman.estimator import KalmanEstimator
+from rtrate.pipeline.pipeline import Pipeline
 from rtrate.sim.scenarios import load_scenario
 from rtrate.sim.simulation import SimResult, simulate
+from rtrate.values import Measurement
 
 CORES = ("lean", "filterpy-ekf", "filterpy-ukf")
 

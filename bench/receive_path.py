@@ -34,10 +34,10 @@ import can
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from rtrate.config import BUNDLED_CONFIG_PATH, load_config
-from rtrate.frames import CanFrame
-from rtrate.pipeline import Pipeline
+from rtrate.config.model import BUNDLED_CONFIG_PATH, load_config
+from rtrate.pipeline.pipeline import Pipeline
 from rtrate.sim.simulation import simulate
+from rtrate.values import CanFrame
 
 SENSOR_IDS = (0x0CFF5080, 0x0CFF5181)
 RECV_TIMEOUT_S = 0.002

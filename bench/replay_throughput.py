@@ -18,11 +18,11 @@ from pathlib import Path
 
 import cantools
 
-from rtrate.config import BUNDLED_CONFIG_PATH, load_config
-from rtrate.frames import CanFrame
-from rtrate.pipeline import Pipeline
+from rtrate.config.model import BUNDLED_CONFIG_PATH, load_config
+from rtrate.pipeline.pipeline import Pipeline
 from rtrate.sim.scenarios import load_scenario
 from rtrate.sim.simulation import simulate
+from rtrate.values import CanFrame
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from rtrate.config import Config
+from rtrate.config.args import add_config_argument, config_from_args
+from rtrate.config.model import Config
 from rtrate.errors import LogFormatError
-from rtrate.frames import CanFrame
-from rtrate.logio import BadLine, CandumpWriter, DropCount, LogReader
-from rtrate.pipeline import Pipeline
-from rtrate.samples import RateStatus
+from rtrate.logs.files import BadLine, CandumpWriter, DropCount, LogReader
+from rtrate.pipeline.pipeline import Pipeline
+from rtrate.values import CanFrame, RateStatus
 
 CSV_HEADER = "t_s,p_i_kpa,p_d_kpa,p_b_kpa,dpdt_kpa_s,temperature_c,status\n"
 _MAX_REPORTED_BAD_LINES = 20
@@ -171,3 +172,32 @@ class _Progress:
 def progress_stream() -> TextIO | None:
     """stderr when it is a terminal, else None (no progress bar in logs and CI)."""
     return sys.stderr if sys.stderr.isatty() else None
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``replay``."""
+    p = sub.add_parser("replay", help="run the pipeline over a recorded CAN log")
+    p.add_argument("input", metavar="INPUT", help="candump -L log, or .asc/.blf/.trc/.csv/.mf4")
+    add_config_argument(p, estimator=True)
+    p.add_argument("--output", metavar="OUT.log", help="candump log of the frames rtrate sends")
+    p.add_argument("--csv", metavar="OUT.csv", help="CSV of the estimates")
+    p.add_argument("--strict", action="store_true", help="fail on the first malformed line")
+    p.add_argument("--quiet", action="store_true", help="no summary, no progress bar")
+    p.add_argument("--start", type=float, metavar="T_S",
+                   help="start the output clock at T_S (the daemon logs its own; default: first frame)")
+    p.set_defaults(func=run_replay)
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    """``rtrate replay``: run the pipeline over a recorded log, print the summary."""
+    summary = replay(
+        Path(args.input), config_from_args(args),
+        output=Path(args.output) if args.output else None,
+        csv_path=Path(args.csv) if args.csv else None,
+        strict=args.strict,
+        progress=None if args.quiet else progress_stream(),
+        start_s=args.start,
+    )
+    if not args.quiet:
+        print(summary.format())
+    return 0

@@ -6,9 +6,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtrate.codec import MessageLayout, compile_message, load_dbc
-from rtrate.e2e import e2e_crc
-from rtrate.frames import CanFrame
+from rtrate.matrix.e2e import e2e_crc
+from rtrate.matrix.layout import MessageLayout, compile_message, load_dbc
+from rtrate.values import CanFrame
 
 DBC = Path(__file__).resolve().parent.parent / "dbc" / "rtrate.dbc"
 T0 = 1_700_000_000.0
@@ -84,7 +84,7 @@ def stream(
 
 
 def write_candump(frames: Iterable[CanFrame], path: Path) -> Path:
-    from rtrate.logio import CandumpWriter
+    from rtrate.logs.files import CandumpWriter
 
     with CandumpWriter(path) as writer:
         for frame in frames:

@@ -10,9 +10,9 @@ import pytest
 from rtrate.calib.conductance import measure_conductance
 from rtrate.calib.labsim import LabRig, LabRun, run_lab
 from rtrate.cli import main
-from rtrate.config import BUNDLED_CONFIG_PATH, Config, load_config
+from rtrate.config.model import BUNDLED_CONFIG_PATH, Config, load_config
 from rtrate.errors import CalibrationError
-from rtrate.logio import CandumpWriter
+from rtrate.logs.files import CandumpWriter
 
 C_TRUE = 1.1e-8  # the paper's solenoid valve, 1.1 dm³/(s·bar)
 B_TRUE = 0.38

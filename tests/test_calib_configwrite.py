@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from rtrate.calib.configwrite import Edit, edit_device_values, format_number, write_config
-from rtrate.config import BUNDLED_CONFIG_PATH, load_config, parse_config
+from rtrate.config.model import BUNDLED_CONFIG_PATH, load_config, parse_config
 from rtrate.errors import CalibrationError
 
 EDITS = [Edit("tube_radius_m", 4.0123456e-4, "effective radius for K = 7.51e-3 (run.log)"),

@@ -12,13 +12,13 @@ from rtrate.calib.calibrate import calibrate
 from rtrate.calib.fit import FitOptions
 from rtrate.calib.logdata import read_reference
 from rtrate.cli import main
-from rtrate.config import BUNDLED_CONFIG_PATH, Config, load_config
+from rtrate.config.model import BUNDLED_CONFIG_PATH, Config, load_config
 from rtrate.errors import CalibrationError
-from rtrate.frames import CanFrame
-from rtrate.logio import CandumpWriter
+from rtrate.logs.files import CandumpWriter
 from rtrate.physics import Gas, Tube, rate_coefficient_direct, viscosity_pa_s
 from rtrate.sim.scenarios import load_scenario
 from rtrate.sim.simulation import SimResult, simulate
+from rtrate.values import CanFrame
 
 # A calibration rig: the brake chamber replaced by a rigid, well heat-exchanged volume
 # (the rod cannot move, h_b S_b = 1000 W/K) filled from the supply through a throttle,

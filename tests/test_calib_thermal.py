@@ -10,9 +10,9 @@ import pytest
 from rtrate.calib.labsim import LabRig, LabRun, run_lab, truth_at
 from rtrate.calib.thermal import measure_thermal
 from rtrate.cli import main
-from rtrate.config import BUNDLED_CONFIG_PATH, Config, load_config
+from rtrate.config.model import BUNDLED_CONFIG_PATH, Config, load_config
 from rtrate.errors import CalibrationError
-from rtrate.logio import CandumpWriter
+from rtrate.logs.files import CandumpWriter
 
 # fill in two steps, then vent in two steps, holding ~0.85 s after each closure
 STAIRS = ((0.1, "fill"), (0.14, "closed"), (1.0, "fill"), (1.04, "closed"),

@@ -9,13 +9,12 @@ from pathlib import Path
 import pytest
 from cantools.database.can import Database
 
-from rtrate.codec import ByteOrder, MessageLayout, compile_message, load_dbc
-from rtrate.decoder import FrameDecoder, SensorDecoder, Verdict
-from rtrate.e2e import e2e_crc
-from rtrate.encoder import BrakeRateEncoder, DiagEncoder, DiagSnapshot
 from rtrate.errors import DbcError
-from rtrate.frames import CanFrame
-from rtrate.samples import Quantity, RateStatus
+from rtrate.matrix.decode import FrameDecoder, SensorDecoder, Verdict
+from rtrate.matrix.e2e import e2e_crc
+from rtrate.matrix.encode import BrakeRateEncoder, DiagEncoder, DiagSnapshot
+from rtrate.matrix.layout import ByteOrder, MessageLayout, compile_message, load_dbc
+from rtrate.values import CanFrame, Quantity, RateStatus
 
 DBC = Path(__file__).parent.parent / "dbc" / "rtrate.dbc"
 PD_ID, PD_DATA_ID = 0x0CFF5181, 0xFF51

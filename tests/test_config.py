@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from rtrate.cli import EXIT_CONFIG, main
-from rtrate.config import BUNDLED_CONFIG_PATH, load_config, parse_config
+from rtrate.config.model import BUNDLED_CONFIG_PATH, load_config, parse_config
 from rtrate.errors import ConfigError
 
 BUNDLED = BUNDLED_CONFIG_PATH.read_text()

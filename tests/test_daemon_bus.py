@@ -25,8 +25,8 @@ from rtrate.daemon.bus import (
 )
 from rtrate.daemon.service import Service, sensor_ids
 from rtrate.errors import ConfigError
-from rtrate.frames import CanFrame
-from rtrate.pipeline import Pipeline
+from rtrate.pipeline.pipeline import Pipeline
+from rtrate.values import CanFrame
 from tests.test_daemon_fakes import PD_ID, PI_ID, FakeClock, Medium, make_config
 
 CAN_EFF_FLAG = 0x80000000

@@ -10,8 +10,8 @@ from itertools import pairwise
 from pathlib import Path
 
 from rtrate.daemon.display import LiveDisplay, Reading, format_reading
-from rtrate.logio import iter_log
-from rtrate.samples import RateStatus
+from rtrate.logs.files import iter_log
+from rtrate.values import RateStatus
 
 REPO = Path(__file__).resolve().parent.parent
 

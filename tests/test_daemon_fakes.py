@@ -17,9 +17,9 @@ from typing import Any
 import can
 import pytest
 
-from rtrate.config import BUNDLED_CONFIG_PATH, Config, load_config
-from rtrate.daemon.bus import message_from_frame
-from rtrate.frames import CanFrame
+from rtrate.config.model import BUNDLED_CONFIG_PATH, Config, load_config
+from rtrate.logs.pycan import message_from_frame
+from rtrate.values import CanFrame
 from tests.synth import DBC, T0
 
 RATE_ID = 0x0CFF6090

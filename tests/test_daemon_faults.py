@@ -12,9 +12,8 @@ import pytest
 from rtrate.daemon.runtime import Cause
 from rtrate.daemon.service import Service
 from rtrate.errors import BusError, RtrateError
-from rtrate.frames import CanFrame
-from rtrate.pipeline import Pipeline
-from rtrate.samples import RateStatus
+from rtrate.pipeline.pipeline import Pipeline
+from rtrate.values import CanFrame, RateStatus
 from tests.synth import T0, stream
 from tests.test_daemon_fakes import RATE_ID, FakeClock, Medium, make_config
 from tests.test_daemon_service import START, Tap, fill, run_until

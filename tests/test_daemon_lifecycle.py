@@ -15,14 +15,14 @@ from pathlib import Path
 import pytest
 
 from rtrate import cli
-from rtrate.config import Config, load_config
+from rtrate.config.model import Config, load_config
 from rtrate.daemon.cli import JournalFormatter
 from rtrate.daemon.runtime import Cause
+from rtrate.daemon.sdnotify import SdNotifier
 from rtrate.daemon.service import Service
 from rtrate.daemon.signals import Control, installed
-from rtrate.frames import CanFrame
-from rtrate.pipeline import Pipeline
-from rtrate.sdnotify import SdNotifier
+from rtrate.pipeline.pipeline import Pipeline
+from rtrate.values import CanFrame
 from tests.test_daemon_fakes import RATE_ID, FakeClock, Medium, unique_channel, write_config
 from tests.test_daemon_service import START
 

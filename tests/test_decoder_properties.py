@@ -8,12 +8,11 @@ from cantools.database.can import Database
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtrate.codec import compile_message, load_dbc
-from rtrate.decoder import FrameDecoder, SensorDecoder, Verdict
-from rtrate.e2e import e2e_crc
-from rtrate.encoder import BrakeRateEncoder
-from rtrate.frames import CanFrame
-from rtrate.samples import Quantity, RateStatus
+from rtrate.matrix.decode import FrameDecoder, SensorDecoder, Verdict
+from rtrate.matrix.e2e import e2e_crc
+from rtrate.matrix.encode import BrakeRateEncoder
+from rtrate.matrix.layout import compile_message, load_dbc
+from rtrate.values import CanFrame, Quantity, RateStatus
 
 DBC = Path(__file__).parent.parent / "dbc" / "rtrate.dbc"
 INPUTS = {  # message → (quantity, value signal, data ID, identifier)

@@ -9,12 +9,11 @@ from typing import Any
 
 import pytest
 
-from rtrate.codec import MessageLayout, compile_message, load_dbc
-from rtrate.decoder import FrameDecoder, SensorDecoder, Verdict
-from rtrate.e2e import AliveCounterChecker, CounterVerdict, crc8_sae_j1850, e2e_crc
-from rtrate.encoder import BrakeRateEncoder
-from rtrate.frames import CanFrame
-from rtrate.samples import Quantity, RateStatus
+from rtrate.matrix.decode import FrameDecoder, SensorDecoder, Verdict
+from rtrate.matrix.e2e import AliveCounterChecker, CounterVerdict, crc8_sae_j1850, e2e_crc
+from rtrate.matrix.encode import BrakeRateEncoder
+from rtrate.matrix.layout import MessageLayout, compile_message, load_dbc
+from rtrate.values import CanFrame, Quantity, RateStatus
 
 DATA = Path(__file__).parent / "data"
 DBC = Path(__file__).parent.parent / "dbc" / "rtrate.dbc"

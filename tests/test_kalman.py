@@ -11,12 +11,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtrate.config import BUNDLED_CONFIG_PATH, Config, InputConfig, load_config
+from rtrate.config.model import BUNDLED_CONFIG_PATH, Config, InputConfig, load_config
 from rtrate.errors import ConfigError
 from rtrate.estimators import make_estimator
 from rtrate.estimators.isothermal import IsothermalEstimator
-from rtrate.estimators.kalman import KalmanEstimator
-from rtrate.samples import (
+from rtrate.estimators.kalman.estimator import KalmanEstimator
+from rtrate.values import (
     HEALTH_CORRECTION_UNAVAILABLE,
     HEALTH_FILTER_RESET,
     HEALTH_LAMINAR_LIMIT,
@@ -306,7 +306,7 @@ def test_bundled_config_kalman_section_is_validated() -> None:
     assert kc.gate_sigma == 5.0 and kc.pd_offset_limit_pa == 100.0
     text = BUNDLED_CONFIG_PATH.read_text().replace("    gate_sigma: 5.0", "    gate_sigma: 5.0\n    gate_sigmaa: 3.0")
     with pytest.raises(ConfigError, match="gate_sigmaa"):
-        from rtrate.config import parse_config
+        from rtrate.config.model import parse_config
 
         parse_config(text, source=BUNDLED_CONFIG_PATH)
 
@@ -314,8 +314,8 @@ def test_bundled_config_kalman_section_is_validated() -> None:
 def test_config_file_lists_every_kalman_parameter_at_its_default() -> None:
     import yaml
 
-    from rtrate.configschema import Section
-    from rtrate.estimators.kalman_config import parse_kalman_config
+    from rtrate.config.schema import Section
+    from rtrate.estimators.kalman.params import parse_kalman_config
 
     listed = yaml.safe_load(BUNDLED_CONFIG_PATH.read_text())["estimator"]["kalman"]
     defaults = parse_kalman_config(Section({}, "estimator.kalman"))

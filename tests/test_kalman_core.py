@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
 
-from rtrate.estimators.ekf_core import ContainerEKF
-from rtrate.estimators.kalman_filterpy import FilterpyEKFCore, transition
+from rtrate.estimators.kalman.core import ContainerEKF
+from rtrate.estimators.kalman.model import N_STATE, ContainerModel
+from rtrate.estimators.kalman.reference import FilterpyEKFCore, transition
 from rtrate.estimators.lagcomp import RateSmoother, lag_compensated_rate, lag_weights
 from rtrate.estimators.offset import PdOffsetEstimator
-from rtrate.estimators.thermal_model import N_STATE, ContainerModel
 from rtrate.physics import Gas, Tube
 
 GAS = Gas()

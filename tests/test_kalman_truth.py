@@ -3,7 +3,7 @@
 Brake chamber of fixed volume filled/exhausted through an ISO 6358 valve, container fed
 through the laminar tube by the exact compressible law, energy balance with h·S; sensors
 sampled at 1 kHz on two free-running clocks with noise and quantisation; each PD sample is
-paired with the latest PI sample, as rtrate.pairing does. Integrated by RK4 at 25 µs.
+paired with the latest PI sample, as rtrate.pipeline.pairing does. Integrated by RK4 at 25 µs.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rtrate.samples import Measurement
+from rtrate.values import Measurement
 
 R_GAS, CV = 287.0, 718.0
 CP = CV + R_GAS

@@ -1,4 +1,4 @@
-"""Tests for rtrate.logio and rtrate.candump: candump -L text, python-can formats, id filter."""
+"""Tests for rtrate.logs.files and rtrate.logs.candump: candump -L text, python-can formats, id filter."""
 
 from __future__ import annotations
 
@@ -11,10 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtrate.candump import _Bad, _parse_full, parse_line
 from rtrate.errors import LogFormatError, RtrateError
-from rtrate.frames import CanFrame
-from rtrate.logio import (
+from rtrate.logs.candump import _Bad, _parse_full, parse_line
+from rtrate.logs.files import (
     BadLine,
     CandumpWriter,
     DropCount,
@@ -25,6 +24,7 @@ from rtrate.logio import (
     iter_log,
     parse_candump_line,
 )
+from rtrate.values import CanFrame
 
 DATA = Path(__file__).parent / "data"
 GOLDEN = DATA / "golden.log"

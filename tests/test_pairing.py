@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from rtrate.pairing import Pairer
-from rtrate.samples import Quantity, Sample
+from rtrate.pipeline.pairing import Pairer
+from rtrate.values import Quantity, Sample
 
 
 def pi(t: float, v: float = 2.0e5) -> Sample:

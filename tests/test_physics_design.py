@@ -7,9 +7,9 @@ from dataclasses import replace
 
 import pytest
 
+from rtrate.analysis.design import EXIT_DESIGN_OUT_OF_LIMITS, design_report
 from rtrate.cli import main
-from rtrate.config import BUNDLED_CONFIG_PATH, load_config, parse_config
-from rtrate.design import EXIT_DESIGN_OUT_OF_LIMITS, design_report
+from rtrate.config.model import BUNDLED_CONFIG_PATH, load_config, parse_config
 from rtrate.physics import (
     Gas,
     Tube,

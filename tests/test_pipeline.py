@@ -7,10 +7,9 @@ from pathlib import Path
 import cantools
 import pytest
 
-from rtrate.config import BUNDLED_CONFIG_PATH, load_config
-from rtrate.frames import CanFrame
-from rtrate.pipeline import Pipeline
-from rtrate.samples import RateStatus
+from rtrate.config.model import BUNDLED_CONFIG_PATH, load_config
+from rtrate.pipeline.pipeline import Pipeline
+from rtrate.values import CanFrame, RateStatus
 from tests.synth import DBC, T0, encoders, stream
 
 DB = cantools.database.load_file(DBC)
@@ -53,7 +52,7 @@ def test_steady_fill_gives_the_isothermal_rate_on_every_pd_sample() -> None:
 
 
 def test_counters_and_crcs_of_the_output_are_consecutive_and_valid() -> None:
-    from rtrate.e2e import e2e_crc
+    from rtrate.matrix.e2e import e2e_crc
 
     _, out = run(stream(0.03, lambda t: 150.0, lambda t: 0.5))
     counters = [f.data[6] & 0x0F for f in out if f.arbitration_id == RATE_ID]
@@ -165,7 +164,7 @@ def test_stop_frame_is_not_available() -> None:
 
 
 def test_bad_mapping_in_config_is_a_config_error(tmp_path: Path) -> None:
-    from rtrate.config import parse_config
+    from rtrate.config.model import parse_config
     from rtrate.errors import ConfigError
 
     config = parse_config(f"can: {{dbc: {DBC}, inputs: {{p_d: {{signal: PD_Presure}}}}}}")

@@ -11,14 +11,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rtrate.cli import EXIT_ERROR, EXIT_STRICT, main
-from rtrate.config import BUNDLED_CONFIG_PATH, load_config
-from rtrate.decoder import Verdict
-from rtrate.e2e import e2e_crc
-from rtrate.frames import CanFrame
-from rtrate.logio import format_candump_line
-from rtrate.pipeline import Pipeline
+from rtrate.config.model import BUNDLED_CONFIG_PATH, load_config
+from rtrate.logs.files import format_candump_line
+from rtrate.matrix.decode import Verdict
+from rtrate.matrix.e2e import e2e_crc
+from rtrate.pipeline.pipeline import Pipeline
 from rtrate.replay import CSV_HEADER, replay
-from rtrate.samples import RateStatus
+from rtrate.values import CanFrame, RateStatus
 from tests.synth import DBC, T0, stream, write_candump
 
 DB = cantools.database.load_file(DBC)

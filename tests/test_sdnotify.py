@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from rtrate.sdnotify import SdNotifier
+from rtrate.daemon.sdnotify import SdNotifier
 
 RECV_TIMEOUT_S = 2.0
 
@@ -144,7 +144,7 @@ def test_datagram_carries_the_senders_pid(path_systemd: FakeSystemd) -> None:
 
 
 def test_without_notify_socket_every_call_is_a_no_op(caplog: pytest.LogCaptureFixture) -> None:
-    caplog.set_level(logging.DEBUG, logger="rtrate.sdnotify")
+    caplog.set_level(logging.DEBUG, logger="rtrate.daemon.sdnotify")
     with SdNotifier({}) as notifier:
         assert not notifier.enabled
         assert notifier.ready() is False
@@ -186,7 +186,7 @@ def test_relative_notify_socket_is_refused_and_logged(caplog: pytest.LogCaptureF
 def test_missing_socket_is_logged_once_with_its_errno(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    caplog.set_level(logging.DEBUG, logger="rtrate.sdnotify")
+    caplog.set_level(logging.DEBUG, logger="rtrate.daemon.sdnotify")
     with SdNotifier({"NOTIFY_SOCKET": str(tmp_path / "absent")}) as notifier:
         assert notifier.ready() is False
         assert notifier.watchdog() is False

@@ -8,7 +8,7 @@ import cantools
 import numpy as np
 import pytest
 
-from rtrate.e2e import AliveCounterChecker, CounterVerdict, e2e_crc
+from rtrate.matrix.e2e import AliveCounterChecker, CounterVerdict, e2e_crc
 from rtrate.sim.scenarios import load_scenario
 from rtrate.sim.sensors import first_order_lag, sampling_times_s
 from rtrate.sim.simulation import SimResult, simulate

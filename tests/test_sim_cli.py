@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from rtrate.errors import ScenarioError
-from rtrate.frames import CanFrame
-from rtrate.logio import iter_log
+from rtrate.logs.files import iter_log
 from rtrate.sim import cli
+from rtrate.values import CanFrame
 
 REQUIRED = ["t_s", "p_b_pa", "p_i_pa", "p_d_pa", "dpb_dt_pa_s", "dpi_dt_pa_s", "theta_i_k"]
 SHORT = ["--scenario", "paper", "--set", "duration_s=0.4"]

@@ -34,7 +34,7 @@ from rtrate.calib.fit import (
     to_jsonable,
 )
 from rtrate.calib.logdata import SampleSeries, load_grid
-from rtrate.config import Config
+from rtrate.config.model import Config
 from rtrate.errors import CalibrationError
 
 

@@ -12,7 +12,24 @@ import json
 from pathlib import Path
 from typing import Any
 
+from rtrate.config.args import config_from_args
+
 DEFAULT_PLOT = "-"  # sentinel of a bare --plot: a PNG next to the log
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``calibrate``, ``conductance`` and ``thermal``; numpy loads only when run."""
+    p = sub.add_parser("calibrate", help="fit K and h_i·S_i of the device to a recorded "
+                       "calibration run")
+    add_calibrate_arguments(p)
+    p.set_defaults(func=run_calibrate)
+    p = sub.add_parser("conductance", help="sonic conductance C (and b) of a valve from an "
+                       "isothermal vent (eq. 27)")
+    add_conductance_arguments(p)
+    p.set_defaults(func=run_conductance)
+    p = sub.add_parser("thermal", help="gas temperature at valve closures (eq. 26) and h_i·S_i")
+    add_thermal_arguments(p)
+    p.set_defaults(func=run_thermal)
 
 
 def _common(p: argparse.ArgumentParser, what: str) -> None:
@@ -78,12 +95,6 @@ def add_thermal_arguments(p: argparse.ArgumentParser) -> None:
                    help="container volume (default device.container_volume_m3)")
 
 
-def _config(args: argparse.Namespace) -> Any:
-    from rtrate.config import BUNDLED_CONFIG_PATH, load_config
-
-    return load_config(args.config if args.config else BUNDLED_CONFIG_PATH)
-
-
 def _plot_path(args: argparse.Namespace, what: str) -> Path | None:
     if args.plot is None:
         return None
@@ -103,7 +114,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     from rtrate.calib.logdata import read_reference
     from rtrate.errors import CalibrationError
 
-    config = _config(args)
+    config = config_from_args(args)
     if args.window < 3 or args.window % 2 == 0:
         raise CalibrationError(f"--window: expected an odd number of samples ≥ 3, got {args.window}")
     options = FitOptions(
@@ -175,7 +186,7 @@ def run_conductance(args: argparse.Namespace) -> int:
     """``rtrate conductance``."""
     from rtrate.calib.conductance import measure_conductance
 
-    result = measure_conductance(args.log, _config(args), volume_m3=args.volume_m3,
+    result = measure_conductance(args.log, config_from_args(args), volume_m3=args.volume_m3,
                                  theta_k=args.temperature_k, b_given=args.critical_ratio)
     data, text = result.to_dict(), result.format()
     plot = _plot_path(args, "conductance")
@@ -192,7 +203,7 @@ def run_thermal(args: argparse.Namespace) -> int:
     """``rtrate thermal``."""
     from rtrate.calib.thermal import measure_thermal
 
-    result = measure_thermal(args.log, _config(args), volume_m3=args.volume_m3)
+    result = measure_thermal(args.log, config_from_args(args), volume_m3=args.volume_m3)
     data, text = result.to_dict(), result.format()
     plot = _plot_path(args, "thermal")
     if plot is not None:

@@ -39,7 +39,7 @@ from rtrate.calib.signal import (
     savgol_coefficients,
     weighted_lstsq,
 )
-from rtrate.config import Config
+from rtrate.config.model import Config
 from rtrate.errors import CalibrationError
 
 ISO_RHO0_KG_M3 = 1.185

@@ -21,7 +21,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtrate.config import Config, parse_config
+from rtrate.config.model import Config, parse_config
 from rtrate.errors import CalibrationError, ConfigError
 
 NOTE_PREFIX = "# rtrate calibrate:"

@@ -42,7 +42,7 @@ from rtrate.calib.signal import (
     spread_invalid,
     weighted_lstsq,
 )
-from rtrate.config import Config
+from rtrate.config.model import Config
 from rtrate.errors import CalibrationError
 
 METHODS = ("dynamic", "fill")

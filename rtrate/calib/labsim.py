@@ -27,11 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rtrate.calib.signal import FloatArray
-from rtrate.frames import CanFrame
 from rtrate.sim.canlog import encode_stream, load_layouts, merge_frames
 from rtrate.sim.model import iso6358_flow_kg_s
 from rtrate.sim.params import PressureSensorParams
 from rtrate.sim.sensors import STREAM_PD, STREAM_PI, pressure_stream, stream_rng
+from rtrate.values import CanFrame
 
 VALVE_STATES = ("closed", "fill", "vent")
 DEFAULT_T0_S = 1_700_000_000.0

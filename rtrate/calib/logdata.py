@@ -1,7 +1,7 @@
 """A recorded log → validated sensor samples → a uniform time series (SI, log clock).
 
-Frames are decoded by the pipeline's :class:`~rtrate.decoder.FrameDecoder`, built from the
-config's inputs the way :class:`~rtrate.pipeline.Pipeline` builds it (DBC layouts, E2E
+Frames are decoded by the pipeline's :class:`~rtrate.matrix.decode.FrameDecoder`, built from the
+config's inputs the way :class:`~rtrate.pipeline.pipeline.Pipeline` builds it (DBC layouts, E2E
 counter and CRC, J1939 markers, ranges; the outputs and the estimator are not needed
 here), and p_i below
 ``estimator.isothermal.min_p_i_pa`` is dropped as replay drops it, so a calibration sees
@@ -21,13 +21,12 @@ from typing import Any
 import numpy as np
 
 from rtrate.calib.signal import BoolArray, FloatArray
-from rtrate.codec import compile_message, load_dbc
-from rtrate.config import Config
-from rtrate.decoder import FrameDecoder, SensorDecoder
+from rtrate.config.model import Config
 from rtrate.errors import CalibrationError, ConfigError, DbcError
-from rtrate.frames import CanFrame
-from rtrate.logio import BadLine, LogReader
-from rtrate.samples import Quantity
+from rtrate.logs.files import BadLine, LogReader
+from rtrate.matrix.decode import FrameDecoder, SensorDecoder
+from rtrate.matrix.layout import compile_message, load_dbc
+from rtrate.values import CanFrame, Quantity
 
 MIN_GRID_SAMPLES = 200  # fewer grid points than this: too short to calibrate anything
 
@@ -269,7 +268,7 @@ def _reference_csv(path: Path, header: list[str]) -> SampleSeries:
 
 
 def _reference_log(path: Path, dbc_path: Path, message_name: str, signal_name: str) -> SampleSeries:
-    from rtrate.codec import UnitKind, si_conversion
+    from rtrate.matrix.layout import UnitKind, si_conversion
 
     db = load_dbc(dbc_path)
     try:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtrate.calib.signal import FloatArray
-from rtrate.config import Config
+from rtrate.config.model import Config
 from rtrate.physics import viscosity_pa_s
 
 _N_LARGE = 50.0  # above this NTU the tube gas is at the wall temperature

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from rtrate.plotting import require_matplotlib
+from rtrate.analysis.plotting import require_matplotlib
 
 if TYPE_CHECKING:
     from rtrate.calib.calibrate import CalibrationResult

@@ -37,7 +37,7 @@ import numpy as np
 from rtrate.calib.fit import Estimate, to_jsonable
 from rtrate.calib.logdata import load_grid
 from rtrate.calib.signal import FloatArray, savgol, savgol_coefficients, weighted_lstsq
-from rtrate.config import Config
+from rtrate.config.model import Config
 from rtrate.errors import CalibrationError
 
 WINDOW = 11

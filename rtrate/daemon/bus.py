@@ -32,9 +32,10 @@ from typing import Any
 
 import can
 
-from rtrate.config import Config
+from rtrate.config.model import Config
 from rtrate.errors import ConfigError
-from rtrate.frames import CanFrame
+from rtrate.logs.pycan import frame_from_message, message_from_frame
+from rtrate.values import CanFrame
 
 log = logging.getLogger("rtrate.daemon")
 CAN_EFF_MASK = 0x1FFFFFFF
@@ -196,26 +197,6 @@ def describe_error_frame(frame: CanFrame) -> tuple[str, bool, bool]:
     bits = frame.arbitration_id
     names = [name for bit, name in CAN_ERR_CLASSES if bits & bit] or [f"class 0x{bits:X}"]
     return ",".join(names), bool(bits & CAN_ERR_BUSOFF), bool(bits & CAN_ERR_RESTARTED)
-
-
-def frame_from_message(msg: can.Message, channel: str) -> CanFrame:
-    """python-can Message → CanFrame: receive timestamp to 1 µs, logio's error-frame convention.
-
-    1 µs is the resolution of candump -L logs: a log of what the daemon received then
-    replays with exactly the timestamps the daemon used.
-    """
-    return CanFrame(
-        round(float(msg.timestamp), 6), msg.arbitration_id,
-        b"" if msg.is_remote_frame else bytes(msg.data),
-        bool(msg.is_extended_id or msg.is_error_frame), channel,
-        bool(msg.is_error_frame), bool(msg.is_remote_frame), bool(msg.is_fd),
-    )
-
-
-def message_from_frame(frame: CanFrame) -> can.Message:
-    """CanFrame → python-can Message to send (no channel: the bus's own)."""
-    return can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
-                       is_extended_id=frame.is_extended_id, is_fd=frame.is_fd)
 
 
 class LiveBus:

@@ -15,7 +15,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from rtrate.config import (
+from rtrate.config.model import (
     BUNDLED_CONFIG_PATH,
     DEFAULT_CONFIG_PATH,
     ESTIMATORS,
@@ -66,6 +66,16 @@ def _freeze_heap() -> None:
     gc.freeze()
 
 
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``run`` and ``demo``."""
+    p = sub.add_parser("run", help="the live daemon: SocketCAN in, BRAKE_RATE and RTRATE_DIAG out")
+    add_run_arguments(p)
+    p.set_defaults(func=run_command)
+    p = sub.add_parser("demo", help="the live daemon on a virtual bus fed by the simulator")
+    add_demo_arguments(p)
+    p.set_defaults(func=demo_command)
+
+
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``rtrate run``."""
     p.add_argument("--config", metavar="FILE", default=str(DEFAULT_CONFIG_PATH),
@@ -86,9 +96,9 @@ def _loader(path: Path, channel: str | None) -> Config:
 
 def run_command(args: argparse.Namespace) -> int:
     """``rtrate run``: the daemon, until SIGTERM or SIGINT."""
+    from rtrate.daemon.sdnotify import SdNotifier
     from rtrate.daemon.service import Service
     from rtrate.daemon.signals import Control, installed
-    from rtrate.sdnotify import SdNotifier
 
     path = Path(args.config)
     channel: str | None = args.channel

@@ -32,18 +32,17 @@ from typing import TextIO
 import can
 import numpy as np
 
-from rtrate.config import Config, load_config
-from rtrate.daemon.bus import message_from_frame
+from rtrate.config.model import Config, load_config
 from rtrate.daemon.display import LiveDisplay, Reading
 from rtrate.daemon.runtime import Cause
 from rtrate.daemon.service import Service
 from rtrate.daemon.signals import Control, installed
 from rtrate.errors import RtrateError
-from rtrate.frames import CanFrame
-from rtrate.logio import CandumpWriter
-from rtrate.pipeline import Pipeline
+from rtrate.logs.files import CandumpWriter
+from rtrate.logs.pycan import message_from_frame
+from rtrate.pipeline.pipeline import Pipeline
 from rtrate.replay import CSV_HEADER
-from rtrate.samples import RateStatus
+from rtrate.values import CanFrame, RateStatus
 
 log = logging.getLogger("rtrate.demo")
 LEAD_S = 0.05  # the ECU starts this long after the daemon is ready (INITIALISING shows)
@@ -338,12 +337,12 @@ def _summary(out: TextIO, options: DemoOptions, service: Service, ecu: SensorEcu
 
 
 def _evaluate(out: TextIO, d: Path, plot: bool, title: str) -> None:
-    from rtrate.evaluate import accuracy, load_estimates, load_truth
+    from rtrate.analysis.evaluate import accuracy, load_estimates, load_truth
 
     estimates, truth = load_estimates(d / "live.csv"), load_truth(d / "truth.csv")
     out.write(accuracy(estimates, truth).format() + "\n")
     if plot:
-        from rtrate.plotting import plot_comparison
+        from rtrate.analysis.plotting import plot_comparison
 
         try:
             png = plot_comparison(d / "live.csv", d / "truth.csv", d / "live.png", title)

@@ -8,8 +8,8 @@ from enum import Enum
 from typing import Protocol
 
 from rtrate.daemon.bus import SensorId
-from rtrate.frames import CanFrame
-from rtrate.pipeline import Pipeline
+from rtrate.pipeline.pipeline import Pipeline
+from rtrate.values import CanFrame
 
 
 class Clock(Protocol):

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import can
 
-from rtrate.config import Config
+from rtrate.config.model import Config
 from rtrate.daemon.bus import (
     SYS_CLASS_NET,
     BusFactory,
@@ -34,13 +34,12 @@ from rtrate.daemon.bus import (
     open_bus,
 )
 from rtrate.daemon.runtime import Cause, Clock, LoopTiming, SystemClock, Tap, sensor_ids
+from rtrate.daemon.sdnotify import SdNotifier
 from rtrate.daemon.signals import Control
 from rtrate.daemon.state import Backoff, DaemonStats, ErrorBudget, LogThrottle, status_line
 from rtrate.errors import BusError, ConfigError, DbcError, RtrateError
-from rtrate.frames import CanFrame
-from rtrate.pipeline import Pipeline
-from rtrate.samples import RateStatus
-from rtrate.sdnotify import SdNotifier
+from rtrate.pipeline.pipeline import Pipeline
+from rtrate.values import CanFrame, RateStatus
 
 log = logging.getLogger("rtrate.daemon")
 

@@ -6,8 +6,8 @@ import logging
 from collections import deque
 from dataclasses import dataclass
 
-from rtrate.pipeline import PipelineCounters
-from rtrate.samples import RateStatus
+from rtrate.pipeline.pipeline import PipelineCounters
+from rtrate.values import RateStatus
 
 
 @dataclass(slots=True)

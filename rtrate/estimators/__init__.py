@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from rtrate.config import Config
+    from rtrate.config.model import Config
     from rtrate.estimators.base import Estimator
 
 
@@ -13,7 +13,7 @@ def make_estimator(config: Config) -> Estimator:
     """The estimator ``config.estimator.kind`` names: ``isothermal`` or ``kalman``."""
     kind = config.estimator.kind
     if kind == "kalman":
-        from rtrate.estimators.kalman import KalmanEstimator
+        from rtrate.estimators.kalman.estimator import KalmanEstimator
 
         return KalmanEstimator(config)
     if kind == "isothermal":

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Protocol
 
-from rtrate.samples import Estimate, Health, Measurement
+from rtrate.values import Estimate, Health, Measurement
 
 ESTIMATOR_CODES = {"isothermal": 0, "kalman": 1}  # DIAG_Estimator values
 

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import math
 
-from rtrate.config import Config
+from rtrate.config.model import Config
 from rtrate.estimators.base import EstimateValues
 from rtrate.estimators.lagcomp import lag_compensated_rate
 from rtrate.physics import LAMINAR_REYNOLDS_LIMIT, mass_flow_kg_s, viscosity_pa_s
-from rtrate.samples import (
+from rtrate.values import (
     HEALTH_LAMINAR_LIMIT,
     HEALTH_TEMP_SENSOR_USED,
     Estimate,

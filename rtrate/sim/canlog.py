@@ -16,11 +16,11 @@ from types import MappingProxyType
 import cantools
 import numpy as np
 
-from rtrate.e2e import e2e_crc
 from rtrate.errors import DbcError
-from rtrate.frames import CanFrame
+from rtrate.matrix.e2e import e2e_crc
 from rtrate.sim.params import BackgroundParams
 from rtrate.sim.sensors import SensorStream
+from rtrate.values import CanFrame
 
 DEFAULT_DBC_PATH = Path(__file__).resolve().parents[2] / "dbc" / "rtrate.dbc"
 MAX_VALID_RAW = 0xFAFF

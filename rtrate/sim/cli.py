@@ -16,6 +16,16 @@ from rtrate.sim.params import DEFAULT_T0_S
 STUDY_CHOICES = ("volume", "channels", "radius", "length", "all")
 
 
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``simulate`` and ``study``; each imports the simulator only when run."""
+    p = sub.add_parser("simulate", help="physics simulation: CAN log plus ground truth")
+    add_arguments(p)
+    p.set_defaults(func=run)
+    p = sub.add_parser("study", help="parameter studies of V, n, r, L (paper Figs. 6 and 12)")
+    add_study_arguments(p)
+    p.set_defaults(func=run_study_cli)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``rtrate simulate`` options to ``parser``."""
     parser.add_argument("--scenario", default="paper", metavar="NAME|FILE.yaml",

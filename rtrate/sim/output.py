@@ -16,7 +16,7 @@ from typing import Any
 
 from rtrate import __version__
 from rtrate.errors import RtrateError
-from rtrate.logio import CandumpWriter
+from rtrate.logs.files import CandumpWriter
 from rtrate.sim.params import VALVE_STATES
 from rtrate.sim.schema import to_plain
 from rtrate.sim.simulation import TRUTH_COLUMNS, SimResult, nominal_device

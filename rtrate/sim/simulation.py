@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from rtrate.frames import CanFrame
 from rtrate.sim.canlog import (
     background_frames,
     encode_stream,
@@ -38,6 +37,7 @@ from rtrate.sim.sensors import (
     stream_rng,
     temperature_stream,
 )
+from rtrate.values import CanFrame
 
 FloatArray = npt.NDArray[np.float64]
 

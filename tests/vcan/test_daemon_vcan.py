@@ -20,11 +20,11 @@ from typing import Any, Self
 import can
 import pytest
 
-from rtrate.config import load_config
+from rtrate.config.model import load_config
 from rtrate.daemon.runtime import Cause
 from rtrate.daemon.service import Service
-from rtrate.frames import CanFrame
-from rtrate.pipeline import Pipeline
+from rtrate.pipeline.pipeline import Pipeline
+from rtrate.values import CanFrame
 from tests.synth import stream
 from tests.test_daemon_fakes import PD_ID, PI_ID, RATE_ID, write_config
 

@@ -337,7 +337,7 @@ class RawRecorder:
         self._sock.close()
         import can
 
-        from rtrate.daemon.bus import frame_from_message
+        from rtrate.logs.pycan import frame_from_message
 
         frames = []
         for seconds, nanoseconds, can_id, data in self._raw:
@@ -563,9 +563,9 @@ def _run_replay(received: Path, config: Path, start: str, out: Path) -> Replay:
 
 def _pipeline_outputs(received: list[Frame], start_s: float, config: Path) -> list[tuple[int, bytes]]:
     """The outputs of rtrate's pipeline for ``received`` from ``start_s`` (replay's loop)."""
-    from rtrate.config import load_config
-    from rtrate.frames import CanFrame
-    from rtrate.pipeline import Pipeline
+    from rtrate.config.model import load_config
+    from rtrate.pipeline.pipeline import Pipeline
+    from rtrate.values import CanFrame
 
     pipeline = Pipeline(load_config(config))
     out = pipeline.start(start_s)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from rtrate.config import Config
+from rtrate.config.model import Config
 from rtrate.physics import (
     differential_pressure_pa,
     flow_resistance,

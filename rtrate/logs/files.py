@@ -4,12 +4,12 @@
     iter_log(path)       the same as a generator
     CandumpWriter(path)  listener-style writer of candump -L lines, stop() to close
 
-A ``.log``/``.candump`` file (or no suffix) is candump -L text, parsed by rtrate.candump,
+A ``.log``/``.candump`` file (or no suffix) is candump -L text, parsed by rtrate.logs.candump,
 where the line forms and the frame conventions are described. Other suffixes (.asc, .blf,
 .csv, .trc, .mf4, .db, each optionally .gz) go to python-can's reader for that suffix
-(rtrate.logio_pycan), whose messages are converted to CanFrame by the same conventions.
+(rtrate.logs.pycan), whose messages are converted to CanFrame by the same conventions.
 ``id_filter`` compares the bare id (standard and extended alike) and never drops error
-frames. The names of rtrate.candump that readers of logs use are re-exported here.
+frames. The names of rtrate.logs.candump that readers of logs use are re-exported here.
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from typing import Self, TextIO
 
 from can.io.generic import MessageReader
 
-from rtrate.candump import (
+from rtrate.errors import LogFormatError, RtrateError
+from rtrate.logs.candump import (
     CAN_EFF_MASK,
     CAN_ERR_FLAG,
     CAN_SFF_MASK,
@@ -40,9 +41,8 @@ from rtrate.candump import (
     parse_candump_line,
     parse_line,
 )
-from rtrate.errors import LogFormatError, RtrateError
-from rtrate.frames import CanFrame
-from rtrate.logio_pycan import from_message, open_reader, reader_suffixes, reader_type
+from rtrate.logs.pycan import from_message, open_reader, reader_suffixes, reader_type
+from rtrate.values import CanFrame
 
 __all__ = [
     "CANDUMP_SUFFIXES", "CAN_EFF_MASK", "CAN_ERR_FLAG", "CAN_SFF_MASK", "FD_LENGTHS", "BadLine",

@@ -13,7 +13,7 @@ from typing import Any
 
 import yaml
 
-from rtrate.configschema import Section
+from rtrate.config.schema import Section
 from rtrate.errors import ConfigError
 from rtrate.physics import (
     Gas,
@@ -25,7 +25,7 @@ from rtrate.physics import (
 )
 
 DEFAULT_CONFIG_PATH = Path("/etc/rtrate/rtrate.yaml")
-BUNDLED_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "rtrate.yaml"
+BUNDLED_CONFIG_PATH = Path(__file__).resolve().parents[2] / "config" / "rtrate.yaml"
 ESTIMATORS = ("isothermal", "kalman")
 RATE_OUTPUTS = ("dpi_dt", "dpb_dt")
 LOG_LEVELS = ("debug", "info", "warning", "error")
@@ -119,7 +119,7 @@ class EstimatorConfig:
     kind: str
     rate_output: str | None  # None: the estimator's own default
     isothermal: IsothermalConfig
-    kalman: Any  # rtrate.estimators.kalman_config.KalmanConfig (parsed there)
+    kalman: Any  # rtrate.estimators.kalman.params.KalmanConfig (parsed there)
 
 
 @dataclass(frozen=True, slots=True)
@@ -333,7 +333,7 @@ def _parse_timing(s: Section) -> TimingConfig:
 
 
 def _parse_estimator(s: Section) -> EstimatorConfig:
-    from rtrate.estimators.kalman_config import parse_kalman_config
+    from rtrate.estimators.kalman.params import parse_kalman_config
 
     kind = s.choice("kind", ESTIMATORS, "isothermal")
     rate_output = s.optional_string("rate_output")

@@ -7,7 +7,7 @@ Time is the frames' timestamps (and ``advance(t)`` from the daemon between frame
     DIAG due        = t_start + k · diag_period
     restart         when t − t_last > timestamp_jump, or t < t_last − max_skew
 
-:class:`OutputClock` is the base of :class:`rtrate.pipeline.Pipeline`: it owns the clock
+:class:`OutputClock` is the base of :class:`rtrate.pipeline.pipeline.Pipeline`: it owns the clock
 state and asks the pipeline, through three hooks, for the frames to send
 (``_rate_frame``, ``_diag_frames``) and to forget the inputs (``_reset_inputs``). Frames
 with ``_last_t <= t < _t_safe`` need no clock work; the pipeline checks that inline.
@@ -18,9 +18,8 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 
-from rtrate.config import TimingConfig
-from rtrate.frames import CanFrame
-from rtrate.samples import Estimate, RateStatus
+from rtrate.config.model import TimingConfig
+from rtrate.values import CanFrame, Estimate, RateStatus
 
 
 class OutputClock(ABC):

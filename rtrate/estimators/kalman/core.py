@@ -1,6 +1,6 @@
 """The fixed-shape EKF step of the Kalman estimator, in plain floats (the hot path).
 
-State and model: rtrate.estimators.thermal_model (x = [p_i, θ, ln h, θ_s, θ_b], input u).
+State and model: rtrate.estimators.kalman.model (x = [p_i, θ, ln h, θ_s, θ_b], input u).
 Shapes are fixed, so the step is written out instead of going through numpy's (or
 filterpy's) generic machinery, whose per-call overhead (about 1 µs a call, some 25 calls
 a step, plus filterpy's reshaping and copies) would dominate a 5-state filter;
@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from rtrate.estimators.thermal_model import ContainerModel
+from rtrate.estimators.kalman.model import ContainerModel
 
 _MAX_SUBSTEP_S = 0.00125
 _NOMINAL_DT_S = 0.001

@@ -1,6 +1,6 @@
 """The same filter on filterpy's ExtendedKalmanFilter and UnscentedKalmanFilter.
 
-Drop-in replacements for rtrate.estimators.ekf_core.ContainerEKF (same x, P, predict,
+Drop-in replacements for rtrate.estimators.kalman.core.ContainerEKF (same x, P, predict,
 update_scalar), used by tests/test_kalman_core.py to check the plain-float step against
 filterpy and by bench/kalman_step.py to compare cost and accuracy:
 ``KalmanEstimator(config, core="filterpy-ekf" | "filterpy-ukf")``. Not for the hot path.
@@ -23,8 +23,8 @@ from abc import ABC, abstractmethod
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-from rtrate.estimators.ekf_core import ContainerEKF, _phis
-from rtrate.estimators.thermal_model import N_STATE, ContainerModel
+from rtrate.estimators.kalman.core import ContainerEKF, _phis
+from rtrate.estimators.kalman.model import N_STATE, ContainerModel
 
 _MAX_SUBSTEP_S = 0.00125
 _NOMINAL_DT_S = 0.001

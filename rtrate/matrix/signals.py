@@ -7,7 +7,7 @@ A physical signal is compiled once for its input unit (:func:`scaled_signal`)::
 
 where [raw_lo, raw_hi] is the DBC's range below any J1939 reserved raw value.
 :class:`E2EStamp` puts the next alive counter and the CRC of the data ID and bytes 0..6
-into a payload (rtrate.e2e), or leaves both 0 when E2E is disabled.
+into a payload (rtrate.matrix.e2e), or leaves both 0 when E2E is disabled.
 """
 
 from __future__ import annotations
@@ -15,7 +15,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from rtrate.codec import (
+from rtrate.errors import DbcError
+from rtrate.matrix.e2e import crc_tables
+from rtrate.matrix.layout import (
     ByteOrder,
     MessageLayout,
     SignalLayout,
@@ -24,8 +26,6 @@ from rtrate.codec import (
     check_crc_signal,
     si_conversion,
 )
-from rtrate.e2e import crc_tables
-from rtrate.errors import DbcError
 
 _PAYLOAD_MASK = (1 << 56) - 1  # bytes 0..6
 
@@ -115,7 +115,7 @@ class E2EStamp:
         if not self.enabled:
             return word.to_bytes(self._length, "little")
         low, mid, high, tail = self._crc
-        # CRC of bytes 0..6 (rtrate.e2e.CrcTables) into byte 7
+        # CRC of bytes 0..6 (rtrate.matrix.e2e.CrcTables) into byte 7
         crc = (low[word & 0xFFFF] ^ mid[(word >> 16) & 0xFFFF] ^ high[(word >> 32) & 0xFFFF]
                ^ tail[(word >> 48) & 0xFF])
         return ((word & _PAYLOAD_MASK) | crc << 56).to_bytes(8, "little")

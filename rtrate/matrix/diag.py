@@ -6,7 +6,7 @@
     page 3  DIAG_PdOffset, DIAG_HeatTransfer, DIAG_TempInnovation
 
 With E2E enabled each page frame gets the next alive counter and the CRC of its data ID
-and bytes 0..6 in byte 7 (rtrate.encoding.E2EStamp); with E2E disabled both are 0.
+and bytes 0..6 in byte 7 (rtrate.matrix.signals.E2EStamp); with E2E disabled both are 0.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from rtrate.codec import ByteOrder, MessageLayout, SignalLayout, UnitKind
-from rtrate.encoding import E2EStamp, ScaledSignal, scaled_signal
 from rtrate.errors import DbcError
+from rtrate.matrix.layout import ByteOrder, MessageLayout, SignalLayout, UnitKind
+from rtrate.matrix.signals import E2EStamp, ScaledSignal, scaled_signal
 
 
 class DiagSnapshot(NamedTuple):

@@ -16,8 +16,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from rtrate.estimators.kalman_config import KalmanConfig
-from rtrate.estimators.thermal_model import I_CHAMBER, I_H, I_THETA, ContainerModel
+from rtrate.estimators.kalman.model import I_CHAMBER, I_H, I_THETA, ContainerModel
+from rtrate.estimators.kalman.params import KalmanConfig
 
 _GAP_HEATING_K_S = 200.0  # how fast unknown flow may heat or cool θ during a gap
 

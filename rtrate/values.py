@@ -1,9 +1,37 @@
-"""Validated values that flow between the pipeline's steps (SI units, sample timestamps)."""
+"""The values passing between the pipeline's steps (SI units, sample timestamps).
+
+    CanFrame → Sample → Measurement → Estimate (with its Health) → RateStatus on the bus
+
+CanFrame is what every step before decoding and after encoding exchanges; the decoder
+turns a sensor frame into a Sample, the pairer two samples into a Measurement, the
+estimator a Measurement into an Estimate, the encoder an Estimate into a BRAKE_RATE frame.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum, IntEnum
+from typing import NamedTuple
+
+
+class CanFrame(NamedTuple):
+    """One CAN frame as received or sent (immutable; ``_replace`` makes a changed copy).
+
+    ``timestamp_s`` is the receive timestamp (seconds, the log's or the kernel's clock);
+    ``arbitration_id`` is the bare identifier (no DBC bit 31); ``data`` holds the payload.
+    A named tuple rather than a frozen dataclass: one is built per output frame, and a
+    tuple is built several times faster.
+    """
+
+    timestamp_s: float
+    arbitration_id: int
+    data: bytes
+    is_extended_id: bool = True
+    channel: str = "can0"
+    is_error_frame: bool = False
+    is_remote_frame: bool = False
+    is_fd: bool = False
+
 
 
 class Quantity(Enum):

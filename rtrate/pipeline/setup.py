@@ -8,11 +8,11 @@ from __future__ import annotations
 
 from cantools.database.can import Database
 
-from rtrate.codec import MessageLayout, compile_message
-from rtrate.config import Config, InputConfig
-from rtrate.decoder import FrameDecoder, SensorDecoder
+from rtrate.config.model import Config, InputConfig
 from rtrate.errors import ConfigError, DbcError
-from rtrate.samples import Quantity
+from rtrate.matrix.decode import FrameDecoder, SensorDecoder
+from rtrate.matrix.layout import MessageLayout, compile_message
+from rtrate.values import Quantity
 
 _QUANTITY = {"p_i": Quantity.P_I, "p_d": Quantity.P_D, "theta_i": Quantity.THETA_I}
 

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from rtrate.analysis.evaluate import PUBLISHED, Truth, accuracy, load_estimates, load_truth
 from rtrate.errors import RtrateError
-from rtrate.evaluate import PUBLISHED, Truth, accuracy, load_estimates, load_truth
 
 INSTALL_HINT = "matplotlib is not installed; install the plot extra: pip install 'rtrate[plot]'"
 

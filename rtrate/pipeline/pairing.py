@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rtrate.samples import Measurement, Quantity, Sample
+from rtrate.values import Measurement, Quantity, Sample
 
 _SLACK_S = 1e-9
 

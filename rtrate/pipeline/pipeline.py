@@ -22,20 +22,20 @@ import math
 from collections import Counter
 from dataclasses import dataclass, replace
 
-from rtrate.codec import load_dbc
-from rtrate.config import Config
-from rtrate.diag import DiagEncoder, DiagSnapshot
-from rtrate.encoder import BrakeRateEncoder
+from rtrate.config.model import Config
 from rtrate.estimators import make_estimator
 from rtrate.estimators.base import ESTIMATOR_CODES, EstimateValues, Estimator
-from rtrate.frames import CanFrame
-from rtrate.pairing import Pairer
-from rtrate.pipeline_clock import OutputClock
-from rtrate.pipeline_setup import frame_decoder, output_layout
-from rtrate.samples import (
+from rtrate.matrix.diag import DiagEncoder, DiagSnapshot
+from rtrate.matrix.encode import BrakeRateEncoder
+from rtrate.matrix.layout import load_dbc
+from rtrate.pipeline.clock import OutputClock
+from rtrate.pipeline.pairing import Pairer
+from rtrate.pipeline.setup import frame_decoder, output_layout
+from rtrate.values import (
     HEALTH_BUS_REOPENED,
     HEALTH_INPUTS_STALE,
     HEALTH_TX_DROPS,
+    CanFrame,
     Estimate,
     Health,
     Measurement,

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import TypeAlias
 
-from rtrate.frames import CanFrame
+from rtrate.values import CanFrame
 
 CAN_ERR_FLAG = 0x20000000
 CAN_EFF_MASK = 0x1FFFFFFF

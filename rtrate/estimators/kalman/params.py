@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rtrate.configschema import Section
+from rtrate.config.schema import Section
 
 
 @dataclass(frozen=True, slots=True)

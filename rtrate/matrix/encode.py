@@ -19,12 +19,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from rtrate.codec import ByteOrder, MessageLayout, SignalLayout, UnitKind
-from rtrate.diag import DiagEncoder, DiagSnapshot
-from rtrate.e2e import E2E_FIELDS, crc_tables
-from rtrate.encoding import E2EStamp, scaled_signal
 from rtrate.errors import DbcError
-from rtrate.samples import RateStatus
+from rtrate.matrix.diag import DiagEncoder, DiagSnapshot
+from rtrate.matrix.e2e import E2E_FIELDS, crc_tables
+from rtrate.matrix.layout import ByteOrder, MessageLayout, SignalLayout, UnitKind
+from rtrate.matrix.signals import E2EStamp, scaled_signal
+from rtrate.values import RateStatus
 
 __all__ = ["BrakeRateEncoder", "DiagEncoder", "DiagSnapshot"]  # the DIAG pair: diag.py
 
@@ -225,7 +225,7 @@ class BrakeRateEncoder:
             bytes45 = status | last_bits
             counter = stamp.next_counter
             stamp.next_counter = (counter + 1) & 0x0F
-            # CRC of bytes 0..6 (rtrate.e2e.CrcTables) into byte 7
+            # CRC of bytes 0..6 (rtrate.matrix.e2e.CrcTables) into byte 7
             crc = low[rate_raw] ^ mid[pressure_raw] ^ high[bytes45] ^ tail[counter]
             return pack(rate_raw, pressure_raw, bytes45, counter, crc), status
 

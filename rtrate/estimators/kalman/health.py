@@ -1,6 +1,6 @@
 """The Kalman estimator's input checks, health bits and status (kalman.py).
 
-Health bits of an estimate (rtrate.samples, DIAG_Health)::
+Health bits of an estimate (rtrate.values, DIAG_Health)::
 
     FILTER_RESET            after a reset in operation or a model mismatch, until converged
     CORRECTION_UNAVAILABLE  not converged: σ_θ > theta_valid_sigma or σ(ṗ_i) > rate_valid_sigma,
@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import math
 
-from rtrate.config import Config
-from rtrate.estimators.ekf_core import ContainerEKF
-from rtrate.estimators.thermal_model import I_CHAMBER, I_H, I_P, I_SENSOR, I_THETA
+from rtrate.config.model import Config
+from rtrate.estimators.kalman.core import ContainerEKF
+from rtrate.estimators.kalman.model import I_CHAMBER, I_H, I_P, I_SENSOR, I_THETA
 from rtrate.physics import LAMINAR_REYNOLDS_LIMIT
-from rtrate.samples import (
+from rtrate.values import (
     HEALTH_CORRECTION_UNAVAILABLE,
     HEALTH_FILTER_RESET,
     HEALTH_LAMINAR_LIMIT,

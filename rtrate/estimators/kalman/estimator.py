@@ -41,27 +41,16 @@ import math
 
 import numpy as np
 
-from rtrate.config import Config
-from rtrate.estimators.ekf_core import ContainerEKF
-from rtrate.estimators.kalman_config import KalmanConfig
-from rtrate.estimators.kalman_health import (
+from rtrate.config.model import Config
+from rtrate.estimators.kalman.core import ContainerEKF
+from rtrate.estimators.kalman.health import (
     FilterGuard,
     HealthRules,
     health_of,
     invalid_estimate,
     measurement_ok,
 )
-from rtrate.estimators.kalman_init import (
-    RestartMemory,
-    initial_covariance,
-    ln_h_prior_var,
-    mismatch_variances,
-    restart_prior,
-)
-from rtrate.estimators.lagcomp import RateSmoother, lag_compensated_rate
-from rtrate.estimators.offset import PdOffsetEstimator
-from rtrate.estimators.pitime import RateHistory
-from rtrate.estimators.thermal_model import (
+from rtrate.estimators.kalman.model import (
     I_CHAMBER,
     I_H,
     I_P,
@@ -71,7 +60,18 @@ from rtrate.estimators.thermal_model import (
     ContainerModel,
     chamber_drive,
 )
-from rtrate.samples import Estimate, Measurement
+from rtrate.estimators.kalman.params import KalmanConfig
+from rtrate.estimators.kalman.pitime import RateHistory
+from rtrate.estimators.kalman.prior import (
+    RestartMemory,
+    initial_covariance,
+    ln_h_prior_var,
+    mismatch_variances,
+    restart_prior,
+)
+from rtrate.estimators.lagcomp import RateSmoother, lag_compensated_rate
+from rtrate.estimators.offset import PdOffsetEstimator
+from rtrate.values import Estimate, Measurement
 
 _SHIFT_ERROR = 0.05  # relative error of the PI-time shift ∫ṗ dt
 _NIS_ALPHA = 0.02  # EMA weight of the normalised innovation squared
@@ -103,7 +103,7 @@ class KalmanEstimator:
         )
         core_class = ContainerEKF
         if core != "lean":
-            from rtrate.estimators.kalman_filterpy import CORES
+            from rtrate.estimators.kalman.reference import CORES
 
             core_class = CORES[core]
         self._chamber_model = kc.tube_gas_temperature == "ntu"

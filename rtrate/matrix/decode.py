@@ -5,12 +5,12 @@ For a frame of a configured input the first rule that applies gives the verdict:
 1. remote frame → ``remote_frame``; CAN FD frame → ``fd_frame``
 2. payload length differs from the DBC's → ``bad_length``
 3. (E2E enabled) CRC in byte 7 wrong → ``crc_error``; discarded, the counter does not advance
-4. (E2E enabled) alive counter, :class:`rtrate.e2e.AliveCounterChecker` → ``counter_repeated``
+4. (E2E enabled) alive counter, :class:`rtrate.matrix.e2e.AliveCounterChecker` → ``counter_repeated``
    or ``counter_jump``, discarded (a gap of 1 to 3 frames is valid, the gap counted lost)
 5. J1939 raw value of the measurement → ``reserved``, ``error_indicator`` or
    ``not_available`` (the counter has advanced: the frame itself was intact)
 6. raw value outside the DBC's [min|max] → ``out_of_range``
-7. otherwise ``valid``, with a :class:`~rtrate.samples.Sample` in Pa or K.
+7. otherwise ``valid``, with a :class:`~rtrate.values.Sample` in Pa or K.
 
 :class:`FrameDecoder` looks the identifier up in a dict; CAN error frames give
 ``error_frame`` whatever their identifier, frames of other identifiers ``ignored``.
@@ -29,7 +29,9 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from enum import Enum
 
-from rtrate.codec import (
+from rtrate.errors import DbcError
+from rtrate.matrix.e2e import E2E_FIELDS, CounterVerdict, counter_verdict, crc_tables, e2e_crc
+from rtrate.matrix.layout import (
     ByteOrder,
     MessageLayout,
     SignalLayout,
@@ -38,10 +40,7 @@ from rtrate.codec import (
     check_crc_signal,
     si_conversion,
 )
-from rtrate.e2e import E2E_FIELDS, CounterVerdict, counter_verdict, crc_tables, e2e_crc
-from rtrate.errors import DbcError
-from rtrate.frames import CanFrame
-from rtrate.samples import Quantity, Sample
+from rtrate.values import CanFrame, Quantity, Sample
 
 
 class Verdict(Enum):
@@ -168,7 +167,7 @@ class SensorDecoder:
 
     @property
     def key(self) -> int:
-        """The :func:`rtrate.codec.frame_key` of this input's identifier."""
+        """The :func:`rtrate.matrix.layout.frame_key` of this input's identifier."""
         return self.layout.key
 
     @property
@@ -270,7 +269,7 @@ class SensorDecoder:
                 bytes01, bytes23, bytes45, byte6, crc = unpack(data)
             except struct.error:  # not 8 bytes
                 return general(data)
-            # CRC of bytes 0..6 (rtrate.e2e.CrcTables); bytes 2..5 are usually zero
+            # CRC of bytes 0..6 (rtrate.matrix.e2e.CrcTables); bytes 2..5 are usually zero
             if bytes23 or bytes45:
                 crc ^= mid[bytes23] ^ high[bytes45]
             # a CRC error, or the first frame, a gap, a repeat or a jump of the alive counter

@@ -1,0 +1,1 @@
+"""Offline analysis: the design check, accuracy against truth, plots."""
