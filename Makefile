@@ -23,13 +23,16 @@ test: $(STAMP)
 test-vcan: $(STAMP)
 	tools/vcan-vm -- $(abspath $(BIN)/python) -m pytest tests/vcan -q -p no:cacheprovider
 
-# Latency and load of `rtrate run` on real SocketCAN (in the VM where the host has no CAN):
-# figures only, never a gate; about 8 minutes under emulation.
+# The live path's real-time goals on real SocketCAN (in the VM where the host has no CAN):
+# rtrate run beside a raw-socket floor facing the same canplayer traffic (CPU per sensor
+# frame, PD frames without an answer, latency, idle CPU), and where its CPU goes (cProfile).
+# Figures only, never a gate; about 6 minutes under emulation.
+VCAN_PY := tools/vcan-vm --timeout 1200 -- $(abspath $(BIN)/python)
 bench-vcan: $(STAMP)
-	tools/vcan-vm --timeout 1200 -- $(abspath $(BIN)/python) bench/latency_vcan.py
-	tools/vcan-vm --timeout 1200 -- $(abspath $(BIN)/python) bench/latency_vcan.py --rate 250
-	tools/vcan-vm --timeout 1200 -- $(abspath $(BIN)/python) bench/load_vcan.py
-	tools/vcan-vm --timeout 1200 -- $(abspath $(BIN)/python) bench/load_vcan.py --sensor-rate 250 --other-rate 1250
+	$(VCAN_PY) bench/load_vcan.py --estimator kalman --sensor-rate 500 --other-rate 2500
+	$(VCAN_PY) bench/load_vcan.py --estimator isothermal --sensor-rate 1000 --other-rate 5000
+	$(VCAN_PY) bench/load_vcan.py --estimator kalman --sensor-rate 1000 --other-rate 5000
+	$(VCAN_PY) bench/profile_vcan.py --estimator kalman --sensor-rate 500 --other-rate 2500
 
 # The live main job: the daemon on python-can's virtual bus fed by a simulated sensor
 # ECU at real pace through one brake cycle, then accuracy against truth and a plot.

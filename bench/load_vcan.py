@@ -1,67 +1,79 @@
-"""``rtrate run`` under a saturated bus on a real SocketCAN interface (vcan): losses, CPU, memory.
+"""``rtrate run`` under load on real SocketCAN (vcan) beside a floor, in one run: the real-time goals.
 
     tools/vcan-vm --timeout 1200 -- /work/main/.venv/bin/python bench/load_vcan.py
-        [--duration 60] [--sensor-rate 1000] [--other-rate 5000] [--warmup-s 5]
-        [--channel vcan0] [--config FILE] [--json FILE]
+        [--estimator kalman] [--sensor-rate 500] [--other-rate 2500] [--duration 20]
+        [--warmup-s 2] [--idle-s 10] [--channel vcan0] [--config FILE] [--json FILE]
 
-canplayer plays a generated log: PI_SENSOR and PD_SENSOR at ``--sensor-rate`` each (PD 0.5 ms
-after PI) and ``--other-rate`` unrelated frames per second (J1939 traffic, the 11-bit id 0x080
-that equals PI's low 11 bits, the 29-bit id 0x1CFF5080 one bit off PI's), for ``--duration``
-seconds of bus time after a warm-up. The defaults give about 7,000 frames/s, what a 1 Mbit/s
-classic CAN bus carries when saturated with 29-bit 8-byte frames (vcan has no bitrate, so
-the rate is the generator's). ``rtrate run`` is a subprocess; candump records its output.
+canplayer plays one generated log twice: PI_SENSOR and PD_SENSOR at ``--sensor-rate`` each
+(PD half a period after PI; p_b a 1 Hz sine of ±50 kPa around 400 kPa and p_i its
+container's isothermal response, so that either estimator tracks a physical signal) and
+``--other-rate`` unrelated frames/s (J1939 traffic and near misses of the sensor ids that
+only an exact kernel filter keeps out). The first time the **floor** answers it: the least
+Python that does the daemon's I/O -- a raw CAN_RAW socket with kernel filters on the two
+sensor ids, one ``recvmsg`` with the kernel timestamp per frame, one 8-byte frame sent per
+PD frame. The second time ``rtrate run`` does (a subprocess, ``estimator.kind`` from
+``--estimator``). candump (C) records the PD frames and the answers with kernel stamps.
 
-Printed:
-* losses: sensor frames sent vs the daemon's received and accepted counts (its stop line),
-  DIAG page 1 (RxSensorFrames, RxRejected, LostFrames; unwrapped over the run), BRAKE_RATE
-  frames vs PD frames (one per PD sample);
-* CPU: the daemon's utime + stime (/proc/PID/stat) over the measured window, per sensor
-  frame and in % of one CPU, beside a floor measured in the same run: the CPU time of one
-  raw-socket receive plus one send in Python (this script, no load);
-* memory: the daemon's RSS (/proc/PID/status VmRSS) sampled every ``--sample-s``: at the start
-  of the window, at its end, the maximum, and the least-squares slope.
+Printed per program, over the frames after the warm-up:
+* CPU per sensor frame: its utime + stime during the play (/proc/PID/stat) over the sensor
+  frames offered, and in % of one CPU;
+* PD frames without an answer (BRAKE_RATE frames of any status count: in a steady feed
+  every BRAKE_RATE frame after the first pair is caused by a PD sample);
+* latency from the PD frame's kernel stamp to its answer's: answers are matched to PD
+  frames in order, each to the earliest unanswered PD frame stamped before it -- exact while
+  every PD frame is answered before the next one arrives, an overestimate otherwise;
+* for rtrate also its idle CPU (``--idle-s`` with no traffic: keep-alives and DIAG only) and
+  what its stop line counts as behind: kernel receive-queue drops, shed frames, late frames.
 
-Under software emulation (tools/vcan-vm, TCG) the daemon may not keep up with 2,000 sensor
-frames/s: the figures say so (frames lost, CPU near 100 %); ``--sensor-rate`` and
-``--other-rate`` scale the load down, ``--duration`` shortens the run.
+Then the ratios and the goals of the live path: no more unanswered PD frames than the floor,
+CPU per sensor frame <= 1.5x the floor's, p99 latency <= 3x the floor's, idle CPU <= 3 %.
+Under software emulation (tools/vcan-vm) every figure is several times a native one; only
+the ratios to the floor measured in the same run mean anything.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import itertools
 import json
+import math
 import os
+import signal
+import socket
+import subprocess
 import sys
 import tempfile
-import threading
 import time
-from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
 
-from latency_vcan import (  # the bench directory, put on the path above
+from tests.support.vcan import (
     BUNDLED_CONFIG,
-    CAN_EFF_FLAG,
     CAN_FRAME,
-    DEGRADED,
-    DIAG_ID,
-    INVALID_INPUT,
+    PD_DATA_ID,
+    PD_ID,
+    PI_DATA_ID,
+    PI_ID,
     RATE_ID,
-    VALID,
+    SO_RXQ_OVFL,
+    TIMESPEC,
     Candump,
     DaemonProcess,
+    Frame,
     canplayer,
-    feed_log,
     machine,
     open_raw,
     process_cpu_s,
-    scaled_config,
+    sensor_payload,
+    vcan_config,
 )
+
+ECHO_ID = 0x0CFF60F0  # the floor's answer
+CAN_EFF_FLAG = 0x80000000
 
 # Unrelated traffic: J1939 messages of a truck's powertrain/body bus, and near misses of
 # the sensor ids that only the kernel filter's exact mask and EFF flag keep out.
@@ -79,246 +91,273 @@ OTHER_FRAMES = (
 )
 
 
-@dataclass
-class Sample:
-    t: float  # monotonic
-    cpu_s: float
-    rss_kib: int
-    wall: float = 0.0  # time.time(): the clock of the kernel's frame stamps
+# -- the feed ----------------------------------------------------------------------------------
+def feed_log(path: Path, seconds: float, rate_hz: float, other_rate_hz: float,
+             k_per_pa_s: float) -> tuple[int, int, int]:
+    """The candump -L log canplayer plays; returns the numbers of (PI, PD, other) frames.
+
+    p_b(t) = 400 kPa + 50 kPa sin(2π t / 1 s); the container follows it by the isothermal
+    law dp_i/dt = K p_i (p_b − p_i) (eq. 10), integrated with 10 substeps per period; PI
+    carries p_i (20 Pa per bit), PD p_d = p_b − p_i half a period later (1 Pa per bit).
+    """
+    period = 1.0 / rate_hz
+    p_i = 400e3
+    owed, e, other, lines = 0.0, 0, 0, []
+    count = round(seconds * rate_hz)
+    for k in range(count):
+        t = k * period
+        stamp = 1.0 + t
+        lines.append(f"({stamp:.6f}) can0 {PI_ID:08X}#"
+                     f"{sensor_payload(round(p_i / 20.0), k, PI_DATA_ID).hex().upper()}\n")
+        owed += other_rate_hz * period
+        while owed >= 1.0:
+            owed -= 1.0
+            lines.append(f"({stamp:.6f}) can0 {OTHER_FRAMES[e % len(OTHER_FRAMES)]}\n")
+            e += 1
+            other += 1
+        for j in range(10):
+            p_b = 400e3 + 50e3 * math.sin(2.0 * math.pi * (t + (j + 0.5) * period / 10))
+            p_i += k_per_pa_s * p_i * (p_b - p_i) * period / 10
+            if j == 4:
+                p_d = p_b - p_i
+        lines.append(f"({stamp + period / 2:.6f}) can0 {PD_ID:08X}#"
+                     f"{sensor_payload(round(p_d) + 32000, k, PD_DATA_ID).hex().upper()}\n")
+    path.write_text("".join(lines), encoding="ascii")
+    return count, count, other
+
+
+# -- the floor ---------------------------------------------------------------------------------
+def run_floor(channel: str) -> int:
+    """The floor: recvmsg with the kernel stamp per sensor frame, one frame sent per PD."""
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    sock = open_raw(channel, [PI_ID, PD_ID], timestamps=True)
+    print("ready", flush=True)
+    anc = socket.CMSG_SPACE(TIMESPEC.size) + socket.CMSG_SPACE(4)
+    recvmsg, send, unpack, pack = sock.recvmsg, sock.send, CAN_FRAME.unpack, CAN_FRAME.pack
+    pd_key, echo_id = PD_ID | CAN_EFF_FLAG, ECHO_ID | CAN_EFF_FLAG
+    while True:
+        raw, ancdata, _, _ = recvmsg(CAN_FRAME.size, anc)
+        for level, kind, payload in ancdata:  # the same work on the stamp as the daemon
+            if level == socket.SOL_SOCKET and kind != SO_RXQ_OVFL:
+                TIMESPEC.unpack_from(payload)
+        can_id, dlc, data = unpack(raw)
+        if can_id == pd_key:
+            send(pack(echo_id, dlc, data))
+
+
+class FloorProcess:
+    """This script as the floor (``--floor``), started and ready."""
+
+    def __init__(self, channel: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, __file__, "--floor", "--channel", channel],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+        self.pid = self.proc.pid
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if line.strip() != "ready":
+            self.stop()
+            raise RuntimeError(f"the floor did not start: {line!r}")
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(30)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        return rc
+
+
+# -- figures -----------------------------------------------------------------------------------
+def percentile(sorted_values: Sequence[float], q: float) -> float:
+    """Nearest-rank percentile of sorted values (nan for none)."""
+    if not sorted_values:
+        return math.nan
+    rank = max(1, math.ceil(q / 100.0 * len(sorted_values)))
+    return sorted_values[min(rank, len(sorted_values)) - 1]
 
 
 @dataclass
-class Sampler:
-    """The daemon's CPU time and RSS every ``period_s`` (a thread)."""
+class Result:
+    """What one program did with the play."""
 
-    pid: int
-    period_s: float
-    samples: list[Sample] = field(default_factory=list)
+    name: str
+    sensor_frames: int  # offered in the measured window
+    pd_frames: int
+    answered: int
+    cpu_s: float  # during the measured window (the play's CPU in proportion)
+    play_s: float
+    play_cpu_s: float  # during the whole play
+    latencies_us: list[float] = field(default_factory=list)
+    behind: dict[str, int] = field(default_factory=dict)
 
-    def __post_init__(self) -> None:
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+    @property
+    def unanswered(self) -> int:
+        return self.pd_frames - self.answered
 
-    def take(self) -> Sample | None:
-        try:
-            status = Path(f"/proc/{self.pid}/status").read_text()
-            rss = next(int(line.split()[1]) for line in status.splitlines()
-                       if line.startswith("VmRSS:"))
-            return Sample(time.monotonic(), process_cpu_s(self.pid), rss, time.time())
-        except (OSError, StopIteration, ValueError):
-            return None
+    @property
+    def cpu_us_per_frame(self) -> float:
+        return self.cpu_s / self.sensor_frames * 1e6 if self.sensor_frames else math.nan
 
-    def _run(self) -> None:
-        while not self._stop.wait(self.period_s):
-            sample = self.take()
-            if sample is not None:
-                self.samples.append(sample)
+    @property
+    def cpu_percent(self) -> float:
+        return self.play_cpu_s / self.play_s * 100.0
 
-    def stop(self) -> list[Sample]:
-        self._stop.set()
-        self._thread.join(10)
-        return self.samples
+    def p(self, q: float) -> float:
+        return percentile(sorted(self.latencies_us), q)
 
 
-def raw_floor_us(channel: str, count: int = 5000) -> float:
-    """CPU time (us) of one raw-socket send plus one receive, in Python, without load."""
-    rx = open_raw(channel, [0x1FFFFF00])
-    tx = open_raw(channel, [0x1FFFFF01])  # sees nothing
-    frame = CAN_FRAME.pack(0x1FFFFF00 | CAN_EFF_FLAG, 8, bytes(8))
+def evaluate(name: str, frames: list[Frame], answer_id: int, warmup_s: float, play_cpu_s: float,
+             play_s: float) -> Result:
+    """Answers matched in order to the PD frames stamped ``warmup_s`` after the first on;
+    the CPU of the warm-up is left out in proportion to the PD frames in it."""
+    every = [f.t for f in frames if f.can_id == PD_ID]
+    t_from = every[0] + warmup_s
+    pds = [t for t in every if t >= t_from]
+    answers = [f.t for f in frames if f.can_id == answer_id and f.t >= t_from]
+    cpu_s = play_cpu_s * len(pds) / len(every)
+    result = Result(name, 2 * len(pds), len(pds), 0, cpu_s, play_s, play_cpu_s)
+    i = 0
+    for t in answers:
+        if i < len(pds) and pds[i] <= t:
+            result.latencies_us.append((t - pds[i]) * 1e6)
+            result.answered += 1
+            i += 1
+    return result
+
+
+def play(channel: str, log: Path, answer_id: int, pid: int, tmp: Path,
+         timeout_s: float) -> tuple[list[Frame], float, float]:
+    """candump records PD and the answers while canplayer plays ``log``; (frames, play
+    seconds, CPU seconds of process ``pid`` meanwhile)."""
+    dump = Candump(channel, [PD_ID, answer_id], tmp / f"recorded-{answer_id:X}.log")
     try:
-        for _ in range(100):
-            tx.send(frame)
-            rx.recv(16)
-        t0 = time.process_time()
-        for _ in range(count):
-            tx.send(frame)
-            rx.recv(16)
-        return (time.process_time() - t0) / count * 1e6
+        time.sleep(0.3)
+        cpu0, t0 = process_cpu_s(pid), time.monotonic()
+        player = canplayer(log, channel)
+        try:
+            _, err = player.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            player.kill()
+            player.communicate()
+            raise
+        seconds = time.monotonic() - t0
+        time.sleep(0.3)  # the answers to the last frames
+        cpu = process_cpu_s(pid) - cpu0
+        if player.returncode != 0:
+            raise RuntimeError(f"canplayer failed ({player.returncode}): {err!r}")
     finally:
-        rx.close()
-        tx.close()
-
-
-def unwrap(values: Sequence[int], modulus: int) -> int:
-    """Total increase of a counter that wraps modulo ``modulus`` (sampled often enough)."""
-    total = 0
-    for a, b in itertools.pairwise(values):
-        total += (b - a) % modulus
-    return total
-
-
-def _unwrapped(values: Sequence[int], modulus: int) -> list[int]:
-    """Running totals of a counter that wraps modulo ``modulus``."""
-    out = values[:1]
-    for a, b in itertools.pairwise(values):
-        out.append(out[-1] + (b - a) % modulus)
-    return list(out)
-
-
-def slope_per_min(samples: Sequence[Sample]) -> float:
-    """Least-squares slope of RSS (KiB per minute)."""
-    n = len(samples)
-    if n < 2:
-        return 0.0
-    mt = sum(s.t for s in samples) / n
-    mr = sum(s.rss_kib for s in samples) / n
-    var = sum((s.t - mt) ** 2 for s in samples)
-    cov = sum((s.t - mt) * (s.rss_kib - mr) for s in samples)
-    return cov / var * 60.0 if var else 0.0
+        frames, other = dump.stop()
+    if other:
+        print(f"  candump: {other[:3]}")
+    return frames, seconds, cpu
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--duration", type=float, default=60.0,
-                        help="seconds of bus time measured, after the warm-up (default 60)")
-    parser.add_argument("--warmup-s", type=float, default=5.0,
-                        help="seconds of load before the measured window (default 5)")
-    parser.add_argument("--sensor-rate", type=float, default=1000.0,
-                        help="PI frames/s and PD frames/s each (default 1000)")
-    parser.add_argument("--other-rate", type=float, default=5000.0,
-                        help="unrelated frames/s (default 5000)")
-    parser.add_argument("--idle-s", type=float, default=3.0,
-                        help="seconds without traffic before the load, to measure idle CPU")
-    parser.add_argument("--sample-s", type=float, default=1.0,
-                        help="CPU/RSS sampling period (default 1 s)")
+    parser.add_argument("--estimator", choices=("isothermal", "kalman"), default="kalman")
+    parser.add_argument("--sensor-rate", type=float, default=500.0,
+                        help="PI frames/s and PD frames/s each (default 500)")
+    parser.add_argument("--other-rate", type=float, default=2500.0,
+                        help="unrelated frames/s (default 2500)")
+    parser.add_argument("--duration", type=float, default=20.0,
+                        help="seconds measured, after the warm-up (default 20)")
+    parser.add_argument("--warmup-s", type=float, default=2.0)
+    parser.add_argument("--idle-s", type=float, default=10.0,
+                        help="seconds without traffic to measure rtrate's idle CPU")
     parser.add_argument("--channel", default=os.environ.get("RTRATE_VCAN_IFACE") or "vcan0")
-    parser.add_argument("--config", type=Path, default=BUNDLED_CONFIG,
-                        help="rtrate configuration (default: the bundled one; --channel wins; "
-                             "below 1 kHz its max_skew_s and stale_timeout_s are scaled by "
-                             "1000/rate)")
+    parser.add_argument("--config", type=Path, default=BUNDLED_CONFIG)
     parser.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as JSON")
+    parser.add_argument("--floor", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    channel = args.channel
+    if args.floor:
+        return run_floor(args.channel)
+
+    from rtrate.config.model import load_config
+
+    channel, rate = args.channel, args.sensor_rate
     total_s = args.warmup_s + args.duration
     print(f"load_vcan on {channel}: {machine()}")
-    floor_us = raw_floor_us(channel)
-    print(f"load: PI and PD at {args.sensor_rate:g} Hz each + {args.other_rate:g} unrelated "
-          f"frames/s = {2 * args.sensor_rate + args.other_rate:g} frames/s for {total_s:g} s "
-          f"({args.warmup_s:g} s warm-up); feeder canplayer, recorder candump", flush=True)
-
+    print(f"load: PI and PD at {rate:g} Hz each + {args.other_rate:g} other frames/s for "
+          f"{total_s:g} s ({args.warmup_s:g} s warm-up); rtrate estimator {args.estimator}",
+          flush=True)
+    results: list[Result] = []
+    idle_pct = math.nan
     with tempfile.TemporaryDirectory(prefix="rtrate-load-") as tmp_dir:
         tmp = Path(tmp_dir)
+        scale = max(1.0, 1000.0 / rate)  # pairing and staleness as at 1 kHz
+        config = vcan_config(tmp / "rtrate.yaml", channel, scale=scale, source=args.config,
+                             settings={"kind": args.estimator})
+        k = load_config(config).rate_coefficient_per_pa_s()
         log = tmp / "load.log"
-        n_pi, n_pd, n_other = feed_log(log, total_s, args.sensor_rate, extras=OTHER_FRAMES,
-                                       extras_per_period=args.other_rate / args.sensor_rate)
-        config = scaled_config(args.config, max(1.0, 1000.0 / args.sensor_rate),
-                               tmp / "rtrate.yaml")
-        dump = Candump(channel, [RATE_ID, DIAG_ID], tmp / "out.log")
-        daemon = DaemonProcess(config, channel)
-        sampler = Sampler(daemon.pid, args.sample_s)
-        stopped = None
+        _, n_pd, n_other = feed_log(log, total_s, rate, args.other_rate, k)
+        timeout = 120.0 + 4.0 * total_s
+
+        floor = FloorProcess(channel)
         try:
-            time.sleep(0.5)
-            idle = sampler.take()
-            time.sleep(args.idle_s)  # no traffic: the cost of the idle ticks alone
-            idle_end = sampler.take()
-            t_play = time.monotonic()
-            player = canplayer(log, channel, total_s * 3 + 120)
-            _, err = player.communicate(timeout=total_s * 3 + 120)
-            play_s = time.monotonic() - t_play
-            if player.returncode != 0:
-                raise RuntimeError(f"canplayer failed: {err!r}")
-            time.sleep(0.5)
-            end = sampler.take()
+            frames, seconds, cpu = play(channel, log, ECHO_ID, floor.pid, tmp, timeout)
         finally:
-            samples = sampler.stop()
-            stopped = daemon.stop()
-            out, dump_other = dump.stop()
+            floor.stop()
+        results.append(evaluate("floor", frames, ECHO_ID, args.warmup_s, cpu, seconds))
 
-    sensor_sent = n_pi + n_pd
-    pace = play_s / total_s  # > 1: canplayer fell behind the log's time
-    window_start = t_play + args.warmup_s * pace
-    window = [s for s in samples if window_start <= s.t <= t_play + play_s]
-    if end is not None:
-        window.append(end)
-    print(f"\nbus: {sensor_sent + n_other} frames in {play_s:.1f} s (log time {total_s:g} s): "
-          f"{sensor_sent / play_s:.0f} sensor + {n_other / play_s:.0f} other = "
-          f"{(sensor_sent + n_other) / play_s:.0f} frames/s")
+        daemon = DaemonProcess(config, channel)
+        try:
+            time.sleep(1.0)
+            cpu0, t0 = process_cpu_s(daemon.pid), time.monotonic()
+            time.sleep(args.idle_s)
+            idle_pct = (process_cpu_s(daemon.pid) - cpu0) / (time.monotonic() - t0) * 100.0
+            frames, seconds, cpu = play(channel, log, RATE_ID, daemon.pid, tmp, timeout)
+        finally:
+            daemon.stop()
+        result = evaluate(f"rtrate ({args.estimator})", frames, RATE_ID, args.warmup_s, cpu,
+                          seconds)
+        figures = daemon.figures() or {}
+        result.behind = {key: int(figures.get(key, -1)) for key in ("kernel_drops", "shed", "late")}
+        results.append(result)
 
-    # losses
-    rate_frames = [(t, d) for t, i, d in out if i == RATE_ID]
-    statuses = Counter(d[4] & 0x0F for _, d in rate_frames)
-    diag1_stamped = [(t / 1e9, d) for t, i, d in out if i == DIAG_ID and d[0] & 0x0F == 1]
-    diag1 = [d for _, d in diag1_stamped]
-    rx_sensor = [d[1] | d[2] << 8 for d in diag1]
-    rx_rejected = [d[3] | d[4] << 8 for d in diag1]
-    lost = [d[5] for d in diag1]
-    figures: dict[str, object] = {"machine": machine(), "args": {
-        "duration_s": args.duration, "warmup_s": args.warmup_s,
-        "sensor_rate_hz": args.sensor_rate, "other_rate_hz": args.other_rate}}
-    print("\nsensor frames")
-    print(f"  sent by the feeder          {sensor_sent} ({n_pi} PI, {n_pd} PD)")
-    if stopped:
-        rx, ok = int(stopped["rx"]), int(stopped["ok"])
-        print(f"  received by rtrate run      {rx} ({ok} accepted); lost {sensor_sent - rx}")
-        print(f"  rtrate run sent             {stopped['tx']} frames, tx dropped "
-              f"{stopped['dropped']}, bus faults {stopped['bus']}")
-        figures.update(sensor_sent=sensor_sent, received=rx, accepted=ok, lost=sensor_sent - rx)
-    if diag1:
-        print(f"  DIAG page 1 (unwrapped)     RxSensorFrames +{unwrap(rx_sensor, 64000)} since "
-              f"the first page, RxRejected {unwrap(rx_rejected, 64000) + rx_rejected[0]}, "
-              f"LostFrames {unwrap(lost, 250) + lost[0]}")
-        figures.update(diag_rejected=unwrap(rx_rejected, 64000) + rx_rejected[0],
-                       diag_lost=unwrap(lost, 250) + lost[0])
-    data_frames = statuses[VALID] + statuses[DEGRADED]
-    print(f"  BRAKE_RATE frames           {len(rate_frames)}: {data_frames} with a value for "
-          f"{n_pd} PD frames, {statuses[INVALID_INPUT]} INVALID_INPUT keep-alives; statuses "
-          f"{dict(sorted(statuses.items()))}")
-    if dump_other:
-        print(f"  candump: {dump_other[:3]}")
-    verdict_lost = bool(stopped) and int(stopped["rx"]) == sensor_sent
-    print(f"  zero sensor frames lost:    {'yes' if verdict_lost else 'NO'}")
-
-    # CPU
-    print("\nCPU of rtrate run (utime + stime)")
-    if len(window) >= 2:
-        w0, w1 = window[0], window[-1]
-        cpu = w1.cpu_s - w0.cpu_s
-        seconds = w1.t - w0.t
-        frames = sensor_sent / play_s * seconds
-        per_frame = cpu / frames * 1e6
-        # sensor frames the daemon accepted in the window: DIAG page 1 at its two ends
-        at = [rx for rx, (t, _) in zip(_unwrapped(rx_sensor, 64000), diag1_stamped, strict=True)
-              if w0.wall <= t <= w1.wall]
-        handled = at[-1] - at[0] if len(at) >= 2 else 0
-        print(f"  window {seconds:.1f} s: {cpu:.2f} s CPU = {cpu / seconds * 100:.1f} % of one CPU; "
-              f"{per_frame:.1f} us per sensor frame offered ({frames:.0f} frames)")
-        per_handled = cpu / handled * 1e6 if handled else per_frame
-        if handled:
-            print(f"  {per_handled:.1f} us per sensor frame accepted by the daemon "
-                  f"({handled} frames, from DIAG page 1)")
-            figures.update(cpu_us_per_accepted_frame=per_handled)
-        print(f"  floor, same run: {floor_us:.1f} us CPU per raw-socket send + receive in Python "
-              f"-> rtrate uses {per_handled / floor_us:.1f} x that per sensor frame it handles")
-        if idle is not None and idle_end is not None and idle_end.t > idle.t:
-            idle_pct = (idle_end.cpu_s - idle.cpu_s) / (idle_end.t - idle.t) * 100
-            print(f"  idle (no traffic, {idle_end.t - idle.t:.1f} s before the load): "
-                  f"{idle_pct:.1f} % of one CPU (keep-alives, DIAG, 2 ms receive timeouts)")
-            figures.update(idle_cpu_percent=idle_pct)
-        figures.update(cpu_percent=cpu / seconds * 100, cpu_us_per_sensor_frame=per_frame,
-                       floor_us_raw_send_recv=floor_us)
-    else:
-        print("  too few samples (run longer)")
-
-    # memory
-    print("\nRSS of rtrate run")
-    if len(window) >= 2:
-        first, last = window[0], window[-1]
-        peak = max(s.rss_kib for s in window)
-        slope = slope_per_min(window)
-        print(f"  start {first.rss_kib / 1024:.1f} MiB, end {last.rss_kib / 1024:.1f} MiB "
-              f"({last.rss_kib - first.rss_kib:+d} KiB), max {peak / 1024:.1f} MiB; slope "
-              f"{slope:+.1f} KiB/min over {len(window)} samples")
-        grows = last.rss_kib - first.rss_kib > 1024 or slope > 256
-        print(f"  memory does not grow:       {'yes' if not grows else 'NO'} "
-              f"(criterion: < 1 MiB over the window and < 256 KiB/min)")
-        figures.update(rss_start_kib=first.rss_kib, rss_end_kib=last.rss_kib,
-                       rss_max_kib=peak, rss_slope_kib_min=slope)
+    print(f"\n{n_pd} PD frames and {n_other} other frames per play; measured from "
+          f"{args.warmup_s:g} s after the first PD frame")
+    print("| program | CPU per sensor frame | CPU during play | PD frames without an answer "
+          "| latency p50 / p99 / max (µs) |")
+    print("|---|---|---|---|---|")
+    for r in results:
+        print(f"| {r.name} | {r.cpu_us_per_frame:.0f} µs | {r.cpu_percent:.1f} % | "
+              f"{r.unanswered} of {r.pd_frames} | {r.p(50):.0f} / {r.p(99):.0f} / "
+              f"{max(r.latencies_us, default=math.nan):.0f} |")
+    floor_r, rt = results
+    print(f"\nrtrate idle (no traffic, {args.idle_s:g} s): {idle_pct:.1f} % of one CPU; behind: "
+          f"kernel drops {rt.behind['kernel_drops']}, shed {rt.behind['shed']}, "
+          f"late {rt.behind['late']}")
+    ratios = {
+        "cpu_per_frame_ratio": rt.cpu_us_per_frame / floor_r.cpu_us_per_frame,
+        "p99_ratio": rt.p(99) / floor_r.p(99),
+    }
+    goals = {
+        "unanswered_not_above_floor": rt.unanswered <= floor_r.unanswered,
+        "cpu_per_frame_le_1.5x": ratios["cpu_per_frame_ratio"] <= 1.5,
+        "p99_le_3x": ratios["p99_ratio"] <= 3.0,
+        "idle_le_3_percent": idle_pct <= 3.0,
+    }
+    print(f"goals: unanswered {rt.unanswered} vs floor {floor_r.unanswered}: "
+          f"{_met(goals['unanswered_not_above_floor'])}; CPU per sensor frame "
+          f"{ratios['cpu_per_frame_ratio']:.2f} x the floor (<= 1.5): "
+          f"{_met(goals['cpu_per_frame_le_1.5x'])}; p99 latency {ratios['p99_ratio']:.2f} x the "
+          f"floor (<= 3): {_met(goals['p99_le_3x'])}; idle CPU {idle_pct:.1f} % (<= 3 %): "
+          f"{_met(goals['idle_le_3_percent'])}")
     if args.json:
-        args.json.write_text(json.dumps(figures, indent=2))
+        args.json.write_text(json.dumps({
+            "machine": machine(), "args": vars(args) | {"config": str(args.config),
+                                                         "json": str(args.json)},
+            "results": [{"name": r.name, "cpu_us_per_frame": r.cpu_us_per_frame,
+                         "cpu_percent": r.cpu_percent, "unanswered": r.unanswered,
+                         "pd_frames": r.pd_frames, "p50_us": r.p(50), "p99_us": r.p(99),
+                         "behind": r.behind} for r in results],
+            "idle_cpu_percent": idle_pct, "ratios": ratios, "goals": goals}, indent=2))
     return 0
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "NOT met"
 
 
 if __name__ == "__main__":

@@ -145,9 +145,21 @@ def test_software_filter_keeps_inputs_and_error_frames_only() -> None:
         CanFrame(100.003, PI_ID & 0x7FF, bytes(8), is_extended_id=False),
         CanFrame(100.004, 0x004, bytes(8), True, "x", is_error_frame=True),
     ])
-    got = [bus.recv(0.002) for _ in range(6)]
+    got = [bus.recv(0.002) for _ in range(4)]
     kept = [(f.arbitration_id, f.is_error_frame) for f in got if f is not None]
     assert kept == [(PI_ID, False), (0x004, True)]
+
+
+def test_a_filtered_frame_does_not_end_the_wait_for_a_wanted_one() -> None:
+    # python-can's BusABC.recv rule: a frame the filter drops is not a timeout; the wait
+    # goes on with the time left, and only a real timeout returns nothing
+    clock = FakeClock(base=100.0)
+    medium = Medium(clock)
+    bus = _live(clock, medium)
+    medium.deliver([CanFrame(100.001, 0x0CF00400, bytes(8)), CanFrame(100.004, PI_ID, bytes(8))])
+    frame = bus.recv(0.005)
+    assert frame is not None and frame.timestamp_s == 100.004
+    assert bus.recv(0.002) is None and clock.time() == pytest.approx(100.006)
 
 
 def test_send_retries_busy_then_tries_once_per_frame_until_one_goes_through() -> None:

@@ -8,6 +8,8 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
+import time
 from collections.abc import Iterator
 from itertools import pairwise
 from pathlib import Path
@@ -117,8 +119,10 @@ def test_sd_notify_ready_watchdog_status_reload_stopping(tmp_path: Path, systemd
     assert len(statuses) >= 2 and "rx 0 frames" in statuses[0] and "faults:" in statuses[0]
     assert messages[-2] == "STOPPING=1" and messages[-1].startswith("STATUS=stopped: NOT_AVAILABLE")
     assert control.stop_reason == "SIGTERM"
-    # the loop reacted at its next step: at most one receive timeout after the signal
-    assert clock.t - script.fired[-1][0] <= service.timing.recv_timeout_s + 1e-9
+    # the loop reacted at its next step: at most one wait after the signal, and the wait
+    # ends at the next keep-alive (10 ms) plus the hold-back at the latest
+    keepalive = service.config.timing.keepalive_period_s + service.hold_back_s
+    assert clock.t - script.fired[-1][0] <= min(service.timing.max_wait_s, keepalive) + 1e-6
     assert service.stats.reloads == 1
 
 
@@ -293,3 +297,48 @@ def test_journal_prefixes_carry_syslog_priorities() -> None:
     formatter = JournalFormatter("%(name)s: %(message)s")
     record = logging.LogRecord("rtrate.daemon", logging.WARNING, __file__, 1, "bus down", None, None)
     assert formatter.format(record) == "<4>rtrate.daemon: bus down"
+
+
+def test_a_background_reload_keeps_the_output_going_while_the_new_pipeline_is_built(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # real clock, virtual bus: the rebuild takes 0.3 s (a slow gateway reading its DBC);
+    # the keep-alives go on meanwhile, and the new configuration is applied when it is built
+    caplog.set_level(logging.INFO, logger="rtrate")
+    path = write_config(tmp_path / "rtrate.yaml", unique_channel())
+    built = threading.Event()
+
+    def slow_load() -> Config:
+        time.sleep(0.3)
+        config = load_config(path)
+        built.set()
+        return config
+
+    sent: list[float] = []
+
+    class Times:
+        def on_received(self, frame: CanFrame) -> None:
+            pass
+
+        def on_output(self, pipeline: Pipeline, frame: CanFrame, sent_ok: bool,
+                      cause: Cause) -> None:
+            if sent_ok and frame.arbitration_id == RATE_ID:
+                sent.append(time.monotonic())
+
+    control = Control()
+    service = Service(load_config(path), load_config=slow_load, control=control, tap=Times(),
+                      background_reload=True)
+    service.start()
+    try:
+        deadline = time.monotonic() + 0.1
+        while time.monotonic() < deadline:
+            service.step()
+        control.reload_requested = True
+        t_reload = time.monotonic()
+        deadline = t_reload + 5.0
+        while service.stats.reloads == 0 and time.monotonic() < deadline:
+            service.step()
+    finally:
+        service.stop()
+    assert built.is_set() and service.stats.reloads == 1 and "configuration reloaded" in caplog.text
+    during = [t for t in sent if t_reload <= t <= t_reload + 0.3]
+    assert len(during) >= 10  # about 30 keep-alives of 10 ms while the build slept 0.3 s

@@ -12,6 +12,7 @@ from rtrate.daemon.service import Service
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame, RateStatus
 from tests.synth import T0, stream
+from rtrate.logs.pycan import message_from_frame
 from tests.test_daemon_fakes import RATE_ID, FakeClock, Medium, make_config
 
 START = T0 - 0.5  # the daemon starts half a second before the sensors
@@ -124,7 +125,7 @@ def test_idle_ticks_send_the_keepalives_replay_computes_and_never_before_due_plu
     hold = config.timing.max_skew_s
     assert service.hold_back_s == hold
     assert live == reference(config, frames, advance_to=clock.time() - hold)
-    timeout = service.timing.recv_timeout_s
+    timeout = 1e-6  # the wait ends exactly at the due time plus the hold-back
     for frame, sent, cause, produced_at in tap.outputs:
         assert sent
         if cause is Cause.TICK:
@@ -200,18 +201,131 @@ def test_a_receive_clock_jump_restarts_the_output_clock_without_a_burst(
     run_until(service, clock, T0 + 0.05)
     before = len(tap.outputs)
     clock.base += jump_s  # NTP stepped the clock
-    for _ in range(30):
+    end = clock.t + 0.06
+    while clock.t < end:
         service.step()
     after = tap.outputs[before:]
-    assert len(after) < 12  # 30 ticks of 2 ms: a few keep-alives, no back-dated burst
+    assert len(after) < 12  # 60 ms: a few keep-alives and DIAG pages, no back-dated burst
     rate = [f for f, _, _, _ in after if f.arbitration_id == RATE_ID]
     assert set(rate_statuses(service.pipeline, rate)) == {RateStatus.INVALID_INPUT}
     assert abs(rate[-1].timestamp_s - clock.time()) < 0.1
     assert "receive clock moved" in caplog.text
 
 
-def test_loop_timing_defaults_tick_faster_than_the_keepalive_period(tmp_path: Path) -> None:
+def test_loop_timing_defaults_bound_the_wait_and_shed_only_far_behind(tmp_path: Path) -> None:
     config = make_config(tmp_path)
     timing = LoopTiming()
-    assert timing.recv_timeout_s <= config.timing.keepalive_period_s / 4
+    assert timing.max_wait_s <= 0.1  # signals and a finished reload are seen within it
+    assert timing.shed_after_s >= 10 * config.timing.keepalive_period_s
     assert timing.backoff_initial_s == 0.1 and timing.backoff_max_s == 2.0
+
+
+def test_a_software_filtered_frame_followed_by_a_sensor_frame_gets_no_tick_between(
+        tmp_path: Path) -> None:
+    # A frame the id check drops is not a receive timeout: the loop must not tick on it
+    # (a tick happens only when the queue is empty), it waits on for the sensor frame.
+    _config, clock, medium, _tap, service = _scripted(tmp_path)
+    frames = stream(0.004, fill, lambda t: 1.0)
+    service.start()
+    run_until(service, clock, T0 - 0.001)
+    calls: list[str] = []
+    tick, process = service._tick, service.pipeline.process
+    service._tick = lambda: calls.append("tick") or tick()  # type: ignore[method-assign]
+    service.pipeline.process = (  # type: ignore[method-assign]
+        lambda f: calls.append("frame") or process(f))
+    other = CanFrame(frames[0].timestamp_s - 0.0001, 0x0CF00400, bytes(8))
+    medium.deliver([other] + frames[:1])
+    while "frame" not in calls:
+        service.step()
+    assert calls == ["frame"]
+
+
+def test_the_loop_sleeps_until_the_next_keepalive_instead_of_polling(tmp_path: Path) -> None:
+    # wake only for work: idle, one receive per keep-alive period (the wait is the time to
+    # the next due frame plus the hold-back), not one per fixed poll period
+    config, clock, _medium, tap, service = _scripted(tmp_path, timing=LoopTiming(
+        max_wait_s=0.5))
+    service.start()
+    steps = 0
+    while clock.time() < START + 0.1:
+        service.step()
+        steps += 1
+    rate = [f for f in tap.frames() if f.arbitration_id == RATE_ID]
+    assert len(rate) == 10 + 1 and steps <= 12
+    assert [round(f.timestamp_s - START, 6) for f in rate] == [
+        round(k * config.timing.keepalive_period_s, 6) for k in range(len(rate))]
+
+
+def _sent_rate(service: Service, medium: Medium, after: float = 0.0) -> list[tuple[float, int]]:
+    """(fake send time, RATE_Status) of every BRAKE_RATE frame that went out."""
+    return [(t, service.pipeline.describe_rate_frame(bytes(m.data))[2]) for t, m in medium.sent
+            if m.arbitration_id == RATE_ID and t >= after]
+
+
+def test_an_estimate_whose_inputs_are_stale_when_sent_is_counted_late_not_published(
+        tmp_path: Path) -> None:
+    # the loop is 8 ms behind (frames queue 8 ms after their stamp): every VALID frame would
+    # go out with 8 ms old inputs, older than stale_timeout_s (5 ms)
+    config, clock, medium, tap, service = _scripted(tmp_path)
+    frames = stream(0.05, fill, lambda t: 1.0)
+    medium.deliver(frames, delay_s=0.008)
+    service.start()
+    run_until(service, clock, T0 + 0.07)
+    published = [(t, s) for t, s in _sent_rate(service, medium)
+                 if s in (RateStatus.VALID, RateStatus.DEGRADED)]
+    assert published == []
+    produced = [f for f, _, c, _ in tap.outputs if c is Cause.FRAME and f.arbitration_id == RATE_ID]
+    assert service.stats.tx_late >= len(produced) - 1 > 40
+    assert service.pipeline.counters.tx_late == service.stats.tx_late
+    assert "not sent" in service.status_line() or "late" in service.status_line()
+
+
+def test_estimates_fresh_when_sent_are_all_published(tmp_path: Path) -> None:
+    config, clock, medium, tap, service = _scripted(tmp_path)
+    medium.deliver(stream(0.05, fill, lambda t: 1.0), delay_s=0.0015)
+    service.start()
+    run_until(service, clock, T0 + 0.06)
+    assert service.stats.tx_late == 0 and service.stats.shed == 0
+    valid = [t for t, s in _sent_rate(service, medium) if s == RateStatus.VALID]
+    assert len(valid) >= 45
+
+
+def test_a_backlog_is_shed_and_the_output_goes_on_invalid_not_initialising(tmp_path: Path) -> None:
+    # the process stalls for 350 ms while valid pairs flow: afterwards the frames older than
+    # shed_after_s are shed (counted, not processed) instead of worked through, the output
+    # clock goes on (no restart into INITIALISING) and the fresh frames are served
+    config, clock, medium, tap, service = _scripted(tmp_path)
+    frames = stream(0.5, fill, lambda t: 1.0)
+    medium.deliver(frames)
+    service.start()
+    run_until(service, clock, T0 + 0.1)
+    clock.set_time(T0 + 0.45)  # the stall: no step ran for 350 ms
+    run_until(service, clock, T0 + 0.55)
+    now = T0 + 0.45
+    backlog = [f for f in frames if T0 + 0.1 <= f.timestamp_s < now]
+    shed = [f for f in backlog if f.timestamp_s < now - service.timing.shed_after_s]
+    assert abs(service.stats.shed - len(shed)) <= 2 and len(shed) > 400
+    assert service.pipeline.counters.rx_shed == service.stats.shed
+    statuses = [s for _, s in _sent_rate(service, medium, after=T0 + 0.1)]
+    assert RateStatus.INITIALISING not in statuses  # no restart of the output clock
+    fresh = [s for t, s in _sent_rate(service, medium, after=now) if t < T0 + 0.5]
+    assert fresh.count(RateStatus.VALID) >= 40  # served again once caught up
+    assert service.stats.tx_late > 0  # the processed part of the backlog was too old to send
+
+
+def test_keepalives_keep_their_period_idle_and_under_a_flood_of_error_frames(
+        tmp_path: Path) -> None:
+    # error frames pass every kernel filter: a flood of them (one every 0.2 ms) must not
+    # stretch the INVALID_INPUT keep-alive period beyond 12 ms
+    config, clock, medium, tap, service = _scripted(tmp_path)
+    medium.deliver(stream(0.02, fill, lambda t: 1.0))
+    flood = [CanFrame(round(T0 + 0.03 + k * 0.0002, 6), 0x004, bytes(8), True, "test",
+                      is_error_frame=True) for k in range(500)]
+    medium.deliver(flood)
+    service.start()
+    run_until(service, clock, T0 + 0.2)
+    sent = _sent_rate(service, medium, after=T0 + 0.025)  # stale from T0 + 0.025 on
+    assert {s for _, s in sent} == {RateStatus.INVALID_INPUT} and len(sent) > 15
+    gaps = [b - a for (a, _), (b, _) in zip(sent, sent[1:], strict=False)]
+    assert max(gaps) <= 0.012 + 1e-4  # the period, at most the hold-back (2 ms) late
+    assert service.stats.error_frames == 500

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import socket
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ from typing import Any
 import can
 
 from rtrate.config.model import Config
+from rtrate.daemon.rawcan import RawCanSocket
 from rtrate.errors import ConfigError
 from rtrate.logs.pycan import frame_from_message, message_from_frame
 from rtrate.values import CanFrame
@@ -200,7 +202,14 @@ def describe_error_frame(frame: CanFrame) -> tuple[str, bool, bool]:
 
 
 class LiveBus:
-    """One open python-can bus with the daemon's receive filter and send policy."""
+    """One open python-can bus with the daemon's receive filter and send policy.
+
+    Receiving and sending go through :class:`rtrate.daemon.rawcan.RawCanSocket` on a
+    SocketCAN bus (python-can's socket, read lean), through python-can's ``recv``/``send``
+    on any other (the virtual bus of the tests and the demo). Both ways ``recv`` waits for
+    a wanted frame until its timeout: a frame the id check drops does not end the wait, as
+    in python-can's ``BusABC.recv``, so None always means "nothing came in time".
+    """
 
     def __init__(self, bus: can.BusABC, settings: BusSettings, tx: TxPolicy,
                  sleep: Callable[[float], None], monotonic: Callable[[], float]) -> None:
@@ -214,30 +223,72 @@ class LiveBus:
         self._stalled_since: float | None = None
         self._closed = False
         self.healthy = False  # a frame went through since open
+        # python-can binds the socket before it installs the kernel filters, so frames of
+        # other ids can be queued right after opening: ids are checked until the queue is
+        # first found empty (a receive timeout); after that only the filters' frames come
+        self._filters_settled = False
+        sock = getattr(bus, "socket", None)
+        self._raw = (RawCanSocket(sock, settings.channel)
+                     if settings.kernel_filtered and isinstance(sock, socket.socket) else None)
+
+    @property
+    def lean(self) -> bool:
+        """True when frames go through the lean socket path (SocketCAN)."""
+        return self._raw is not None
+
+    @property
+    def kernel_drops(self) -> int:
+        """Frames the kernel dropped from the full receive queue since open (SocketCAN)."""
+        return self._raw.kernel_drops if self._raw is not None else 0
+
+    def _wanted(self, frame: CanFrame) -> bool:
+        return frame.is_error_frame or ((frame.arbitration_id << 1) | frame.is_extended_id) \
+            in self._keys
 
     def recv(self, timeout_s: float) -> CanFrame | None:
         """The next wanted frame (or error frame), or None when ``timeout_s`` passed."""
         try:
-            msg = self._bus.recv(timeout_s)
+            raw = self._raw
+            frame = raw.read(timeout_s) if raw is not None else self._bus_recv(timeout_s)
+            if frame is not None and not (self._filters_settled and raw is not None) \
+                    and not self._wanted(frame):
+                frame = self._recv_wanted(timeout_s)
+            elif frame is None:
+                self._filters_settled = True
         except Exception as err:  # every receive failure goes to the main loop, classified
             raise BusFault.from_error(err, "recv", self.settings.channel) from err
-        if msg is None:
-            return None
-        # checked even behind kernel filters: python-can binds the socket before it installs
-        # them, so frames of other ids can slip in right after opening (one set lookup)
-        if not (msg.is_error_frame
-                or ((msg.arbitration_id << 1) | bool(msg.is_extended_id)) in self._keys):
-            return None
-        self.healthy = True
-        return frame_from_message(msg, self.settings.channel)
+        if frame is not None:
+            self.healthy = True
+        return frame
+
+    def _recv_wanted(self, timeout_s: float) -> CanFrame | None:
+        """After a dropped frame: the next wanted one within what is left of the timeout."""
+        deadline = self._monotonic() + timeout_s
+        raw = self._raw
+        while True:
+            left = max(0.0, deadline - self._monotonic())
+            frame = raw.read(left) if raw is not None else self._bus_recv(left)
+            if frame is None:
+                self._filters_settled = True
+                return None
+            if self._wanted(frame):
+                return frame
+
+    def _bus_recv(self, timeout_s: float) -> CanFrame | None:
+        msg = self._bus.recv(timeout_s)
+        return None if msg is None else frame_from_message(msg, self.settings.channel)
 
     def send(self, frame: CanFrame) -> bool:
         """Send ``frame``; False when dropped after bounded retries (TX_BUSY); raises BusFault."""
-        msg = message_from_frame(frame)
+        raw = self._raw
+        msg = message_from_frame(frame) if raw is None else None
         attempts = 1 if self._congested else 1 + self._tx.retries
         for attempt in range(attempts):
             try:
-                self._bus.send(msg, timeout=self._tx.timeout_s)
+                if msg is None:
+                    raw.write(frame)  # type: ignore[union-attr]  # msg is None only with raw
+                else:
+                    self._bus.send(msg, timeout=self._tx.timeout_s)
             except Exception as err:
                 fault = BusFault.from_error(err, "send", self.settings.channel)
                 if fault.kind is not FaultKind.TX_BUSY:

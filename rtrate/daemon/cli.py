@@ -116,7 +116,7 @@ def run_command(args: argparse.Namespace) -> int:
     control = Control()
     with SdNotifier() as notifier, installed(control):
         service = Service(config, load_config=reload_config, notifier=notifier, control=control,
-                          on_config=apply)
+                          on_config=apply, background_reload=True)
         _freeze_heap()  # the DBC, numpy and cantools objects: ~5 ms per full collection
         return service.run()
 

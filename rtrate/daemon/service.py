@@ -1,8 +1,23 @@
 """The daemon's main loop and lifecycle: one thread, every error handled in it.
 
+Wake only for work. The loop blocks in the bus's receive until a frame arrives or its
+next deadline is due: the pipeline's next periodic frame (keep-alive, RTRATE_DIAG page)
+plus the hold-back below, the watchdog ping, the STATUS= line, at most
+``LoopTiming.max_wait_s``. A queued frame is read at once, so the loop works through what
+is queued before it sleeps again, and it ticks only when a whole wait passed without one.
+
+Real time when behind. A sensor frame older than ``LoopTiming.shed_after_s`` when read is
+shed: counted, not processed, and the pipeline's clock is only advanced to it, so a
+backlog costs one read per frame and the output clock never sees a jump. A frame that
+would be sent later than its freshness allows is not sent (counted as late): a VALID or
+DEGRADED BRAKE_RATE frame whose inputs are older than ``timing.stale_timeout_s`` on the
+receive clock when it is due to go out, any other frame more than a keep-alive period
+plus the hold-back after its time. Kernel receive-queue drops (SO_RXQ_OVFL) are counted
+and logged. None of this happens while the daemon keeps up.
+
 Tick rule (why live output equals replay output). A received frame goes to
 ``Pipeline.process``, which first emits the periodic frames due up to the frame's receive
-timestamp -- exactly what replay does. Only when ``recv`` times out (the socket queue was
+timestamp -- exactly what replay does. Only when the receive times out (the socket queue was
 empty) does the loop call ``Pipeline.advance(now - timing.max_skew_s)``, ``now`` read from
 the receive clock (``time.time()``: CLOCK_REALTIME, as SocketCAN's SO_TIMESTAMPNS and the
 virtual bus). A frame stamped before the tick was already queued, and the hold-back covers
@@ -16,6 +31,8 @@ output clock instead of emitting a burst of back-dated frames.
 from __future__ import annotations
 
 import logging
+import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -52,7 +69,8 @@ class Service:
                  clock: Clock | None = None, bus_factory: BusFactory = can.Bus,
                  timing: LoopTiming | None = None, tx: TxPolicy | None = None,
                  tap: Tap | None = None, on_config: Callable[[Config], None] | None = None,
-                 hold_back_s: float | None = None, sys_net: Path = SYS_CLASS_NET) -> None:
+                 hold_back_s: float | None = None, sys_net: Path = SYS_CLASS_NET,
+                 background_reload: bool = False) -> None:
         self.config = config
         self.pipeline = Pipeline(config)  # ConfigError / DbcError: exit 78 at start
         self.settings = BusSettings.from_config(config, sensor_ids(self.pipeline))
@@ -84,6 +102,11 @@ class Service:
         self._logged_status: RateStatus | None = None
         interval = self.notifier.watchdog_interval_s()
         self._watchdog_period = interval / 3.0 if interval else None
+        self._kernel_drops_seen = 0
+        self._background_reload = background_reload
+        self._switch_interval = sys.getswitchinterval()
+        self._reload_thread: threading.Thread | None = None
+        self._reload_result: tuple[Config, Pipeline] | BaseException | None = None
         self._started = False
         self._stopped = False
 
@@ -128,7 +151,12 @@ class Service:
         """One iteration: reload if asked, receive or tick, keep systemd informed."""
         if self.control.reload_requested:
             self.control.reload_requested = False
-            self.reload()
+            if self._background_reload:
+                self._start_background_reload()
+            else:
+                self.reload()
+        if self._reload_thread is not None and not self._reload_thread.is_alive():
+            self._finish_background_reload()
         if self._bus is None:
             self._down_step()
         else:
@@ -171,17 +199,59 @@ class Service:
     # -- receive path -------------------------------------------------------------------
     def _up_step(self, bus: LiveBus) -> None:
         try:
-            frame = bus.recv(self.timing.recv_timeout_s)
+            frame = bus.recv(self._wait_s())
         except BusFault as fault:
             self._on_fault(fault)
             return
         self._rx_errors_in_row = 0
         if frame is None:
             self._tick()
+        elif frame.timestamp_s < self.clock.time() - self.timing.shed_after_s \
+                and not frame.is_error_frame:
+            self._shed(frame)
         else:
             self._on_frame(frame)
+        if bus.kernel_drops != self._kernel_drops_seen:
+            self._on_kernel_drops(bus.kernel_drops)
         if bus.healthy and not self._backoff.at_initial and self._bus is bus:
             self._backoff.reset()
+
+    def _wait_s(self) -> float:
+        """How long the receive may block: until the next deadline, at most max_wait_s."""
+        # the next periodic frame is emitted by a tick at its due time plus the hold-back
+        due = self.pipeline.next_due_s() + self.hold_back_s - self.clock.time()
+        mono = self.clock.monotonic()
+        if self._watchdog_period is not None:
+            due = min(due, self._next_watchdog - mono)
+        wait = min(self.timing.max_wait_s, due, self._next_status - mono)
+        return max(0.0, wait)
+
+    def _shed(self, frame: CanFrame) -> None:
+        """A sensor frame too old when read: counted and skipped, the clock runs on to it."""
+        self.stats.rx_frames += 1
+        self.stats.shed += 1
+        if self._tap is not None:
+            self._tap.on_received(frame)
+        self._throttle.log("shed", self.clock.monotonic(), logging.WARNING,
+                           "the loop fell behind: sensor frames older than %.0f ms when read "
+                           "are shed (%d so far)", self.timing.shed_after_s * 1e3,
+                           self.stats.shed)
+        self.pipeline.note_shed(self.stats.shed)
+        # no gap may look like a clock jump: the output clock follows the shed frames;
+        # what it emits for their times is too old to send and is counted as late
+        t_s = frame.timestamp_s
+        if t_s > self._ref_t:
+            self._ref_t = t_s
+            self._emit(self._pipeline_call(lambda p: p.advance(t_s)), Cause.TICK)
+
+    def _on_kernel_drops(self, total: int) -> None:
+        new = total - self._kernel_drops_seen
+        self._kernel_drops_seen = total
+        self.stats.kernel_drops += new
+        self.pipeline.note_kernel_drops(new)
+        self._throttle.log("kernel-drops", self.clock.monotonic(), logging.WARNING,
+                           "the kernel dropped %d received frames (receive queue full: the "
+                           "loop did not keep up); %d since start", new, self.stats.kernel_drops)
 
     def _on_frame(self, frame: CanFrame) -> None:
         self.stats.rx_frames += 1
@@ -213,7 +283,7 @@ class Service:
             self._try_reopen()
             if self._bus is not None:
                 return
-        self.clock.sleep(max(0.0, min(self._reopen_at - mono, self.timing.recv_timeout_s)))
+        self.clock.sleep(max(0.0, min(self._reopen_at - mono, self._wait_s())))
         self._tick()  # the pipeline's clock keeps running; its outputs count as dropped
 
     def _pipeline_call(self, call: Callable[[Pipeline], list[CanFrame]]) -> list[CanFrame]:
@@ -232,9 +302,18 @@ class Service:
 
     # -- transmit path ------------------------------------------------------------------
     def _emit(self, frames: list[CanFrame], cause: Cause) -> None:
+        if not frames:
+            return
         pipeline = self.pipeline
         rate_id = pipeline.rate_frame_id
+        now = self.clock.time()
+        stale_s = self.config.timing.stale_timeout_s
+        late_s = self.config.timing.keepalive_period_s + self.hold_back_s
         for frame in frames:
+            age = now - frame.timestamp_s
+            if age > late_s or (age > stale_s and pipeline.carries_estimate(frame)):
+                self._on_late(frame, age, cause)
+                continue
             sent = False
             bus = self._bus
             if bus is not None:
@@ -255,6 +334,15 @@ class Service:
                 self.last_rate_frame = frame
             if self._tap is not None:
                 self._tap.on_output(pipeline, frame, sent, cause)
+
+    def _on_late(self, frame: CanFrame, age_s: float, cause: Cause) -> None:
+        self.stats.tx_late += 1
+        self.pipeline.note_tx_late()
+        self._throttle.log("late", self.clock.monotonic(), logging.WARNING,
+                           "frame 0x%X not sent: %.1f ms old when due (the loop fell behind); "
+                           "%d late so far", frame.arbitration_id, age_s * 1e3, self.stats.tx_late)
+        if self._tap is not None:
+            self._tap.on_output(self.pipeline, frame, False, cause)
 
     # -- faults -------------------------------------------------------------------------
     def _on_error_frame(self, frame: CanFrame) -> None:
@@ -310,6 +398,7 @@ class Service:
         down_s = mono - self._down_since if self._down_since is not None else 0.0
         self._bus = bus
         self._down_since = None
+        self._kernel_drops_seen = 0
         self.stats.reopens += 1
         self.pipeline.note_bus_reopen()
         self._throttle.reset("reopen")
@@ -335,12 +424,61 @@ class Service:
             log.warning("reload requested, but this service has no config file to re-read")
             return False
         try:
-            config = self._load_config()
-            pipeline = Pipeline(config)
+            config, pipeline = self._build()
         except (ConfigError, DbcError) as err:
             self.stats.reload_failures += 1
             log.error("reload rejected, keeping the running configuration: %s", err)
             return False
+        return self._apply(config, pipeline)
+
+    def _build(self) -> tuple[Config, Pipeline]:
+        assert self._load_config is not None
+        config = self._load_config()
+        return config, Pipeline(config)
+
+    def _start_background_reload(self) -> None:
+        """SIGHUP in the running daemon: build the new pipeline in a thread, keep sending."""
+        if self._reload_thread is not None:
+            log.info("reload requested while one is being built; the running build re-reads "
+                     "the file only once, so request it again when it is done")
+            return
+        if self._load_config is None:
+            log.warning("reload requested, but this service has no config file to re-read")
+            return
+        self.notifier.reloading()
+        self._reload_result = None
+        # the builder holds the GIL in long stretches; switch threads every 0.5 ms instead of
+        # every 5 ms while it runs, so frames keep their latency
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(0.0005)
+        self._reload_thread = threading.Thread(target=self._build_in_thread,
+                                               name="rtrate-reload", daemon=True)
+        self._reload_thread.start()
+
+    def _build_in_thread(self) -> None:
+        try:
+            self._reload_result = self._build()
+        except BaseException as err:  # noqa: BLE001 - handed to the loop, which decides
+            self._reload_result = err
+
+    def _finish_background_reload(self) -> None:
+        self._reload_thread = None
+        sys.setswitchinterval(self._switch_interval)
+        result, self._reload_result = self._reload_result, None
+        try:
+            if isinstance(result, (ConfigError, DbcError)):
+                self.stats.reload_failures += 1
+                log.error("reload rejected, keeping the running configuration: %s", result)
+            elif isinstance(result, BaseException):
+                self.stats.reload_failures += 1
+                log.error("reload failed, keeping the running configuration: %r", result)
+            elif result is not None:
+                self._apply(*result)
+        finally:
+            self.notifier.ready(self.status_line())
+
+    def _apply(self, config: Config, pipeline: Pipeline) -> bool:
+        """Swap in a built pipeline (reopen the bus if its settings changed)."""
         settings = BusSettings.from_config(config, sensor_ids(pipeline))
         new_bus: LiveBus | None = None
         reopen = settings != self.settings
@@ -357,6 +495,7 @@ class Service:
             if self._bus is not None:
                 self._bus.close()
             self._bus = new_bus
+            self._kernel_drops_seen = 0
             if new_bus is None:
                 self._down_since = self.clock.monotonic()
                 self._reopen_at = self._down_since + self._backoff.next_delay()

@@ -1,8 +1,9 @@
 """Signal handling for the daemon: the handlers only set flags the main loop polls.
 
-SIGTERM and SIGINT request a stop, SIGHUP a reload. The main loop blocks at most one
-receive timeout (a few ms) between polls, so it reacts well within systemd's 3 s stop
-timeout. Tests call :meth:`Control.on_signal` directly instead of sending signals.
+SIGTERM and SIGINT request a stop, SIGHUP a reload. The main loop waits for a frame at most
+until its next periodic output is due -- a keep-alive at least every 10 ms, and never more
+than ``LoopTiming.max_wait_s`` -- so it sees the flags within milliseconds, well within
+systemd's stop timeout. Tests call :meth:`Control.on_signal` directly instead of sending signals.
 """
 
 from __future__ import annotations
@@ -42,10 +43,6 @@ class Control:
         if not self.stop_reason:
             self.stop_reason = reason
         self.stop_requested = True
-
-    def request_reload(self) -> None:
-        """Ask the loop to reload the configuration (from another thread)."""
-        self.reload_requested = True
 
 
 @contextmanager

@@ -24,6 +24,9 @@ class DaemonStats:
     pipeline_errors: int = 0
     reloads: int = 0
     reload_failures: int = 0
+    kernel_drops: int = 0  # frames the kernel dropped from the full receive queue
+    shed: int = 0  # sensor frames too old when read: skipped unprocessed (the loop was behind)
+    tx_late: int = 0  # frames too old when due to be sent: not sent (see Service._emit)
 
 
 def status_name(status: int) -> str:
@@ -40,7 +43,8 @@ def status_line(stats: DaemonStats, counters: PipelineCounters, output_status: R
     bus = f"{channel} up" if bus_up else f"{channel} DOWN"
     return (
         f"{output_status.name}; bus {bus}; rx {stats.rx_frames} frames "
-        f"({counters.accepted} sensor ok), tx {stats.tx_frames}; faults: "
+        f"({counters.accepted} sensor ok), tx {stats.tx_frames}; behind: kernel drops "
+        f"{stats.kernel_drops}, shed {stats.shed}, late {stats.tx_late}; faults: "
         f"error frames {stats.error_frames}, bus {stats.bus_faults}, rx {stats.rx_errors}, "
         f"tx dropped {stats.tx_dropped}, reopens {stats.reopens}, "
         f"pipeline {stats.pipeline_errors}, reload failures {stats.reload_failures}"

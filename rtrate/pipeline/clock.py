@@ -84,6 +84,12 @@ class OutputClock(ABC):
                 out.extend(self._diag_frames(self._next_diag_t))
                 self._next_diag_t += self._diag_s
 
+    def next_due_s(self) -> float:
+        """Time of the next periodic frame (keep-alive or RTRATE_DIAG page); -inf before start."""
+        if not self._started:
+            return -math.inf
+        return min(self._keepalive_due(), self._next_diag_t)
+
     def _set_bounds(self, due: float) -> None:
         """``_t_safe`` and its parts, for the earliest periodic output ``due`` and ``_last_t``."""
         last_t = self._last_t

@@ -69,6 +69,9 @@ class PipelineCounters:
     bus_errors: int = 0
     tx_dropped: int = 0
     bus_reopens: int = 0
+    rx_overflow: int = 0  # frames the kernel dropped from the daemon's full receive queue
+    rx_shed: int = 0  # sensor frames the daemon read too late and skipped
+    tx_late: int = 0  # frames the daemon did not send because they were too old
 
 
 class Pipeline(OutputClock):
@@ -103,6 +106,7 @@ class Pipeline(OutputClock):
         self._estimate_values: EstimateValues | Estimate | None = None
         self.last_data_frame: CanFrame | None = None  # the BRAKE_RATE frame of the last pair
         self._rate_layout = rate_layout
+        self._rate_status = rate_layout.signal("RATE_Status")
         self._last_status = RateStatus.INITIALISING
         self._sticky_bits = 0
         inputs = {q: self.decoder.decoder(q) for q in self.decoder.quantities}
@@ -298,6 +302,23 @@ class Pipeline(OutputClock):
         """Count a close-and-reopen of the bus after a fault."""
         self._counters.bus_reopens += 1
         self._sticky_bits |= HEALTH_BUS_REOPENED
+
+    def note_kernel_drops(self, count: int) -> None:
+        """Count frames the kernel dropped from the full receive queue (SO_RXQ_OVFL)."""
+        self._counters.rx_overflow += count
+
+    def note_shed(self, total: int) -> None:
+        """The daemon's running total of sensor frames shed unprocessed (it fell behind)."""
+        self._counters.rx_shed = total
+
+    def note_tx_late(self, count: int = 1) -> None:
+        """Count frames not sent because they were too old when due to go out."""
+        self._counters.tx_late += count
+
+    def carries_estimate(self, frame: CanFrame) -> bool:
+        """True for a BRAKE_RATE frame whose RATE_Status is VALID or DEGRADED."""
+        return (frame.arbitration_id == self._rate_id and frame.is_extended_id == self._rate_ext
+                and self._rate_status.raw(frame.data) <= RateStatus.DEGRADED)
 
     def stop_frame(self, t_s: float) -> CanFrame:
         """The last BRAKE_RATE frame on shutdown: NOT_AVAILABLE."""

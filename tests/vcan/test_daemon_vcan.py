@@ -115,7 +115,8 @@ def test_kernel_filters_keep_other_traffic_out_and_live_equals_the_pipeline(
     expected = pipeline.start(live[0].timestamp_s)
     for frame in recorder.received:
         expected.extend(pipeline.process(frame))
-    assert live[:len(expected)] == expected
+    assert service.stats.shed == 0 and service.stats.kernel_drops == 0, service.status_line()
+    assert live[:len(expected)] == expected, service.status_line()
     # and the daemon's frames went out on the bus, for the EBS controller
     got = ebs.recv(WAIT_S)
     assert got is not None and got.arbitration_id == RATE_ID

@@ -14,12 +14,11 @@ absolute DBC path) serves the interface. Three recorders listen on the same inte
 * a raw AF_CAN socket in this test on the PI/PD ids: the sensor frames exactly as the daemon
   received them. The kernel stamps a frame once (at netif_rx) and every socket gets that
   stamp, so this socket sees the daemon's receive timestamps; they are converted with the
-  daemon's own ``frame_from_message`` (python-can's ``seconds + ns * 1e-9``, rounded to 1 us),
-  which gives the daemon's pipeline times bit for bit;
+  daemon's own ``kernel_stamp_s`` (rounded to 1 us), which gives the daemon's pipeline times
+  bit for bit;
 * ``candump -L`` on the PI/PD ids: a cross-check that the raw recorder lost nothing (the same
-  frames in the same order; candump's timestamps are the same stamps truncated to 1 us, so
-  they differ from the daemon's rounded ones by 0 or 1 us -- which is why candump's log is
-  not the replay input).
+  frames in the same order) and that a candump recording carries the daemon's own times:
+  candump cuts the kernel stamp to 1 us and so does the daemon, so the two agree exactly.
 
 ``rtrate replay RECEIVED.log --start T`` then runs the pipeline over the received frames,
 starting its output clock at the ``T`` the daemon logged ("output clock started at T").
@@ -60,36 +59,57 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
-import queue
 import re
 import shutil
 import signal
 import socket
 import struct
 import subprocess
-import sys
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import pytest
 
+from tests.support.vcan import (
+    CAN_EFF_FLAG,
+    CAN_EFF_MASK,
+    CAN_FRAME,
+    DBC,
+    DEGRADED,
+    DIAG_DATA_ID,
+    DIAG_ID,
+    INVALID_INPUT,
+    NOT_AVAILABLE,
+    OUTPUT_IDS,
+    PD_ID,
+    RATE_DATA_ID,
+    RATE_ID,
+    SENSOR_IDS,
+    SO_RXQ_OVFL,
+    SO_TIMESTAMPNS,
+    TIMESPEC,
+    VALID,
+    Candump,
+    DaemonProcess,
+    Frame,
+    can_tx_frames,
+    diag_page,
+    e2e_ok,
+    open_raw,
+    parse_candump,
+    rate_status,
+    rtrate_cmd,
+    stop_figures,
+    vcan_config,
+    write_candump,
+)
+
 pytestmark = pytest.mark.vcan
-
-REPO = Path(__file__).resolve().parents[2]
-DBC = REPO / "dbc" / "rtrate.dbc"
-BUNDLED_CONFIG = REPO / "config" / "rtrate.yaml"
-
-PI_ID, PD_ID = 0x0CFF5080, 0x0CFF5181
-RATE_ID, DIAG_ID = 0x0CFF6090, 0x18FF6190
-SENSOR_IDS = (PI_ID, PD_ID)
-OUTPUT_IDS = (RATE_ID, DIAG_ID)
-RATE_DATA_ID, DIAG_DATA_ID = 0xFF60, 0xFF61
-VALID, DEGRADED, INVALID_INPUT, INITIALISING, NOT_AVAILABLE = 0, 1, 2, 3, 15
 
 # Emulated VMs are slow (Python start-up with numpy takes seconds): generous waits that
 # only bound a failure.
@@ -116,18 +136,6 @@ def _slowdown() -> float:
 
 SLOWDOWN = _slowdown()
 
-CAN_EFF_FLAG = 0x80000000
-CAN_EFF_MASK = 0x1FFFFFFF
-CAN_FRAME = struct.Struct("=IB3x8s")
-SOL_CAN_RAW = getattr(socket, "SOL_CAN_RAW", 101)
-CAN_RAW_FILTER = getattr(socket, "CAN_RAW_FILTER", 1)
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
-SO_RXQ_OVFL = 40
-SO_RCVBUFFORCE = 33
-TIMESPEC = struct.Struct("@ll")
-
-
-# -- small tools --------------------------------------------------------------------------
 def _tool(name: str) -> str:
     path = shutil.which(name)
     if path is None:
@@ -147,69 +155,6 @@ def _ip() -> str:
     return ip
 
 
-def _rtrate_cmd() -> list[str]:
-    script = Path(sys.executable).with_name("rtrate")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "rtrate.cli"]
-
-
-def crc8_sae_j1850(data: bytes) -> int:
-    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, final XOR 0xFF."""
-    crc = 0xFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
-
-
-assert crc8_sae_j1850(b"123456789") == 0x4B
-
-
-def e2e_ok(data: bytes, data_id: int) -> bool:
-    return crc8_sae_j1850(bytes((data_id & 0xFF, data_id >> 8)) + data[:7]) == data[7]
-
-
-@dataclass(frozen=True, slots=True)
-class Frame:
-    """One CAN frame of a recording: timestamp (s), 29/11-bit id, payload."""
-
-    t: float
-    can_id: int
-    data: bytes
-
-    @property
-    def key(self) -> tuple[int, bytes]:
-        return self.can_id, self.data
-
-
-def parse_candump(path: Path) -> tuple[list[Frame], list[str]]:
-    """Frames of a ``candump -L`` log, and its DROPCOUNT/other non-frame lines."""
-    frames: list[Frame] = []
-    other: list[str] = []
-    for line in path.read_text(encoding="ascii", errors="replace").splitlines():
-        parts = line.split()
-        if len(parts) == 3 and parts[0].startswith("(") and "#" in parts[2]:
-            ident, _, payload = parts[2].partition("#")
-            frames.append(Frame(float(parts[0][1:-1]), int(ident, 16), bytes.fromhex(payload)))
-        elif line.strip():
-            other.append(line)
-    return frames, other
-
-
-def write_candump(path: Path, frames: list[Frame], channel: str) -> None:
-    with path.open("w", encoding="ascii") as out:
-        for f in frames:
-            out.write(f"({f.t:017.6f}) {channel} {f.can_id:08X}#{f.data.hex().upper()}\n")
-
-
-def rate_status(data: bytes) -> int:
-    return data[4] & 0x0F
-
-
-def diag_page(data: bytes) -> int:
-    return data[0] & 0x0F
-
-
 def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
     deadline = time.monotonic() + timeout_s
     while not condition():
@@ -218,67 +163,11 @@ def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT
         time.sleep(0.01)
 
 
-def _receivers(iface: str, can_id: int) -> int:
-    """How many CAN_RAW receivers on ``iface`` have a filter on ``can_id`` (/proc/net/can)."""
-    count = 0
-    for name in ("rcvlist_all", "rcvlist_fil", "rcvlist_eff", "rcvlist_sff"):
-        try:
-            text = Path("/proc/net/can", name).read_text()
-        except OSError:
-            continue
-        for line in text.splitlines():
-            cols = line.split()
-            if len(cols) >= 3 and cols[0] == iface:
-                with contextlib.suppress(ValueError):
-                    if int(cols[1], 16) & CAN_EFF_MASK == can_id:
-                        count += 1
-    return count
-
-
-# -- processes ----------------------------------------------------------------------------
-class Candump:
-    """``candump -L -d -D IFACE,ID:MASK,...`` into a file; -D survives the link going down."""
-
-    def __init__(self, iface: str, ids: tuple[int, ...], path: Path) -> None:
-        self.path = path
-        before = _receivers(iface, ids[0])
-        spec = ",".join([iface] + [f"{i:08X}:{CAN_EFF_MASK:08X}" for i in ids])
-        self._out = path.open("wb")
-        self.proc = subprocess.Popen([_tool("candump"), "-L", "-d", "-D", spec], stdout=self._out,
-                                     stderr=subprocess.PIPE)
-        # bound once the kernel lists its filter (falls back to a pause without /proc/net/can)
-        deadline = time.monotonic() + 10.0
-        while _receivers(iface, ids[0]) <= before and time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.01)
-        assert self.proc.poll() is None, f"candump failed: {self._stop()}"
-
-    def _stop(self) -> str:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            _, err = self.proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            _, err = self.proc.communicate()
-        self._out.close()
-        return err.decode(errors="replace")
-
-    def stop(self) -> tuple[list[Frame], list[str]]:
-        err = self._stop()
-        frames, other = parse_candump(self.path)
-        # -D: "vcan0: interface down" is reported and candump goes on
-        return frames, other + [line for line in err.splitlines()
-                                if line.strip() and "interface down" not in line]
-
-
 class RawRecorder:
     """A raw CAN socket in a thread: frames with the kernel receive stamp, as the daemon sees it.
 
-    ``Frame.t`` is the daemon's pipeline time of the frame: ``frame_from_message`` applied to
-    a message stamped as python-can's socketcan backend does (``seconds + nanoseconds *
-    1e-9``). The thread only stores what it reads (emulated CPUs are slow); conversion comes
+    ``Frame.t`` is the daemon's pipeline time of the frame: the kernel stamp converted by the
+    daemon's own ``rtrate.daemon.rawcan.kernel_stamp_s``. The thread only stores what it reads (emulated CPUs are slow); conversion comes
     at ``stop``. ``ENETDOWN`` (interface taken down) is counted and reading goes on.
     """
 
@@ -289,17 +178,7 @@ class RawRecorder:
         self.last_stale_s = 0.0  # kernel time of the latest INVALID_INPUT BRAKE_RATE frame
         self._raw: list[tuple[int, int, int, bytes]] = []
         self._stop = threading.Event()
-        sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-        filters = b"".join(struct.pack("=II", i | CAN_EFF_FLAG, CAN_EFF_MASK | CAN_EFF_FLAG)
-                           for i in ids)
-        sock.setsockopt(SOL_CAN_RAW, CAN_RAW_FILTER, filters)
-        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
-        sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 8 << 20)
-        except OSError:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
-        sock.bind((iface,))
+        sock = open_raw(iface, ids, rcvbuf=8 << 20, timestamps=True)
         sock.settimeout(0.05)
         self._sock = sock
         self._thread = threading.Thread(target=self._run, name="raw-recorder", daemon=True)
@@ -335,93 +214,14 @@ class RawRecorder:
         self._stop.set()
         self._thread.join(10)
         self._sock.close()
-        import can
-
-        from rtrate.logs.pycan import frame_from_message
+        from rtrate.daemon.rawcan import kernel_stamp_s
 
         frames = []
         for seconds, nanoseconds, can_id, data in self._raw:
             assert seconds >= 0, "a frame without SO_TIMESTAMPNS"
-            msg = can.Message(timestamp=seconds + nanoseconds * 1e-9,
-                              arbitration_id=can_id & CAN_EFF_MASK, data=data,
-                              is_extended_id=bool(can_id & CAN_EFF_FLAG))
-            frame = frame_from_message(msg, self.iface)
-            frames.append(Frame(frame.timestamp_s, frame.arbitration_id, frame.data))
+            frames.append(Frame(kernel_stamp_s(seconds, nanoseconds), can_id & CAN_EFF_MASK,
+                                data))
         return frames
-
-
-class Daemon:
-    """``rtrate run --config FILE`` as a subprocess; its log lines collected by a thread."""
-
-    START = re.compile(r"output clock started at (\d+\.\d+)")
-
-    def __init__(self, config: Path, cwd: Path) -> None:
-        self.lines: list[str] = []
-        self._lines: queue.Queue[str] = queue.Queue()
-        self.proc = subprocess.Popen([*_rtrate_cmd(), "run", "--config", str(config)], cwd=cwd,
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.PIPE, text=True, bufsize=1)
-        self._reader = threading.Thread(target=self._read, args=(self.proc.stderr,), daemon=True)
-        self._reader.start()
-        try:
-            self.start_s = float(self.wait_for(self.START, START_TIMEOUT_S).group(1))
-        except BaseException:
-            self.stop()
-            raise
-
-    def _read(self, stream: IO[str]) -> None:
-        for line in stream:
-            self._lines.put(line.rstrip("\n"))
-        stream.close()
-
-    def _drain(self) -> None:
-        with contextlib.suppress(queue.Empty):
-            while True:
-                self.lines.append(self._lines.get_nowait())
-
-    def log(self) -> str:
-        self._drain()
-        return "\n".join(self.lines)
-
-    def wait_for(self, pattern: re.Pattern[str], timeout_s: float = WAIT_S,
-                 after: int = 0) -> re.Match[str]:
-        """The first log line from index ``after`` on that matches (fails on exit or timeout)."""
-        deadline = time.monotonic() + timeout_s
-        seen = after
-        while True:
-            self._drain()
-            for line in self.lines[seen:]:
-                match = pattern.search(line)
-                if match:
-                    return match
-            seen = max(seen, len(self.lines))
-            if self.proc.poll() is not None:
-                time.sleep(0.2)
-                self._drain()
-                pytest.fail(f"rtrate run exited ({self.proc.returncode}) before logging "
-                            f"{pattern.pattern!r}:\n{self.log()}", pytrace=False)
-            if time.monotonic() > deadline:
-                pytest.fail(f"rtrate run did not log {pattern.pattern!r} within {timeout_s:.0f} "
-                            f"s:\n{self.log()}", pytrace=False)
-            time.sleep(0.02)
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            rc = self.proc.wait(WAIT_S)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            rc = self.proc.wait()
-        self._reader.join(10)
-        self._drain()
-        return rc
-
-
-STOPPED = re.compile(r"stopped \(.*?\): (?P<status>\w+); bus \S+ (?:up|DOWN); rx (?P<rx>\d+) "
-                     r"frames \((?P<ok>\d+) sensor ok\), tx (?P<tx>\d+); faults: error frames "
-                     r"(?P<err>\d+), bus (?P<bus>\d+), rx (?P<rxerr>\d+), tx dropped "
-                     r"(?P<dropped>\d+), reopens (?P<reopens>\d+)")
 
 
 def write_config(path: Path, iface: str) -> Path:
@@ -433,36 +233,13 @@ def write_config(path: Path, iface: str) -> Path:
     first frame may come more than 1 s after the daemon's start. ``max_skew_s`` and
     ``stale_timeout_s`` are multiplied by SLOWDOWN, as the log's time is. Nothing else changes.
     """
-    text = BUNDLED_CONFIG.read_text(encoding="utf-8")
-    for key, value in (("interface", "socketcan"), ("channel", iface), ("dbc", str(DBC)),
-                       ("timestamp_jump_s", "5.0")):
-        text = _set_key(text, key, lambda _old, v=value: v)
-    for key in ("max_skew_s", "stale_timeout_s"):
-        text = _set_key(text, key, lambda old: repr(float(old) * SLOWDOWN))
-    path.write_text(text, encoding="utf-8")
-    return path
-
-
-def _set_key(text: str, key: str, value: Callable[[str], str]) -> str:
-    pattern = re.compile(rf"^(\s*{key}:\s*)(\S+)", re.MULTILINE)
-    new, count = pattern.subn(lambda m: m.group(1) + value(m.group(2)), text)
-    assert count == 1, f"config/rtrate.yaml changed: {count} lines set {key}"
-    return new
+    return vcan_config(path, iface, scale=SLOWDOWN, settings={"timestamp_jump_s": "5.0"})
 
 
 def canplayer(log: Path, iface: str) -> subprocess.CompletedProcess[str]:
     """Play ``log`` (recorded on can0) into ``iface`` at its real pace; wait for the end."""
     return subprocess.run([_tool("canplayer"), "-I", str(log), f"{iface}=can0"],
                           capture_output=True, text=True, timeout=WAIT_S, check=False)
-
-
-def can_tx_frames() -> int | None:
-    """Frames sent on all CAN interfaces since boot (/proc/net/can/stats TXF), or None."""
-    with contextlib.suppress(OSError, ValueError):
-        for line in Path("/proc/net/can/stats").read_text().splitlines():
-            if "(TXF)" in line:
-                return int(line.split()[0])
-    return None
 
 
 @contextlib.contextmanager
@@ -510,7 +287,7 @@ def sensor_log(tmp_path_factory: pytest.TempPathFactory) -> SensorLog:
     """``rtrate simulate`` of the paper scenario (2 s, PI/PD at 1 kHz, unrelated traffic)."""
     out = tmp_path_factory.mktemp("e2e-sim")
     log = out / "paper.log"
-    proc = subprocess.run([*_rtrate_cmd(), "simulate", "--scenario", "paper", "--seed", "3",
+    proc = subprocess.run([*rtrate_cmd(), "simulate", "--scenario", "paper", "--seed", "3",
                            "--output", str(log), "--truth", str(out / "truth.csv")],
                           capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stderr
@@ -546,7 +323,7 @@ REPLAY_UNPAIRED = re.compile(r"unpaired_pd\s+(\d+)")
 
 def _run_replay(received: Path, config: Path, start: str, out: Path) -> Replay:
     csv = out.with_suffix(".csv")
-    proc = subprocess.run([*_rtrate_cmd(), "replay", str(received), "--config", str(config),
+    proc = subprocess.run([*rtrate_cmd(), "replay", str(received), "--config", str(config),
                            "--start", start, "--output", str(out), "--csv", str(csv)],
                           capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stderr
@@ -648,12 +425,13 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
 
     db = cantools.database.load_file(str(DBC))
     config = write_config(tmp_path / "rtrate.yaml", iface)
-    out_dump = Candump(iface, OUTPUT_IDS, tmp_path / "live_out.log")
-    in_dump = Candump(iface, SENSOR_IDS, tmp_path / "live_in_candump.log")
+    out_dump = Candump(iface, OUTPUT_IDS, tmp_path / "live_out.log", tool=_tool("candump"))
+    in_dump = Candump(iface, SENSOR_IDS, tmp_path / "live_in_candump.log",
+                      tool=_tool("candump"))
     recorder = RawRecorder(iface, (*SENSOR_IDS, RATE_ID))
-    daemon: Daemon | None = None
+    daemon: DaemonProcess | None = None
     try:
-        daemon = Daemon(config, tmp_path)
+        daemon = DaemonProcess(config, cwd=tmp_path, timeout_s=START_TIMEOUT_S)
         # The flood starts once the daemon is up: python-can binds its socket before it sets
         # the receive filters, so frames sent in between reach the daemon unfiltered (a few
         # of a flood; see the module docstring) -- that open-time race is not this test's.
@@ -681,18 +459,18 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
 
     received = [f for f in raw if f.can_id in SENSOR_IDS]
     raw_out = [f for f in raw if f.can_id == RATE_ID]
-    # The raw recorder and candump saw the same sensor frames; their stamps agree to the
-    # microsecond (candump truncates the kernel's stamp, the daemon rounds it).
+    # The raw recorder and candump saw the same sensor frames, with the same microseconds
+    # (both cut the kernel's stamp as the daemon does).
     assert [f.key for f in dumped_in] == [f.key for f in received]
     offsets = [round((a.t - b.t) * 1e6) for a, b in zip(received, dumped_in, strict=True)]
-    assert set(offsets) <= {0, 1}, sorted(set(offsets))
+    assert set(offsets) == {0}, sorted(set(offsets))
     # candump and the raw socket saw the same BRAKE_RATE frames
     assert [f.key for f in raw_out] == [f.key for f in live if f.can_id == RATE_ID]
     assert len(received) == sensor_log.sensor_frames, "canplayer did not deliver every frame"
 
     # The daemon received exactly the sensor frames: the kernel filters kept the rest out
     # (the simulator's unrelated traffic and, with_flood, cangen's), and it lost none.
-    stopped = STOPPED.search(log)
+    stopped = stop_figures(log)
     assert stopped, log
     assert int(stopped["rx"]) == len(received), _losses(live, received, log)
     assert int(stopped["dropped"]) == 0 and int(stopped["bus"]) == 0, log
@@ -700,7 +478,7 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
 
     received_log = tmp_path / "received.log"
     write_candump(received_log, received, "can0")
-    start_text = Daemon.START.search(log).group(1)  # type: ignore[union-attr]
+    start_text = daemon.start_text
     replay = _replay_outputs(received, received_log, start_text, config, live, tmp_path)
     n = len(replay.frames)
     assert [f.key for f in live[:n]] == [f.key for f in replay.frames], \
@@ -759,12 +537,12 @@ def test_link_down_and_up_during_a_run_is_survived(
     part2.write_text("".join(ln + "\n" for ln in frames_lines
                              if float(ln.split()[0][1:-1]) >= t0 + 0.6 * SLOWDOWN), encoding="ascii")
     config = write_config(tmp_path / "rtrate.yaml", iface)
-    dump = Candump(iface, OUTPUT_IDS, tmp_path / "live_out.log")
+    dump = Candump(iface, OUTPUT_IDS, tmp_path / "live_out.log", tool=_tool("candump"))
     recorder = RawRecorder(iface, OUTPUT_IDS)
-    daemon: Daemon | None = None
+    daemon: DaemonProcess | None = None
     marks: dict[str, float] = {}
     try:
-        daemon = Daemon(config, tmp_path)
+        daemon = DaemonProcess(config, cwd=tmp_path, timeout_s=START_TIMEOUT_S)
         assert canplayer(part1, iface).returncode == 0
         time.sleep(0.3)  # the inputs go stale: INVALID_INPUT keep-alives every 10 ms
         marks["down_start"] = time.time()
@@ -814,7 +592,7 @@ def test_link_down_and_up_during_a_run_is_survived(
         _check_e2e(part)
     bus = _last_diag(live, db, 2)
     assert bus["DIAG_BusReopens"] == 1 and bus["DIAG_TxDropped"] >= 1, bus
-    stopped = STOPPED.search(log)
+    stopped = stop_figures(log)
     assert stopped, log
     assert int(stopped["reopens"]) == 1 and int(stopped["bus"]) >= 1, log
     # A frame whose write the kernel accepted just as the link went down is counted as sent
