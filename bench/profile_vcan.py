@@ -3,7 +3,7 @@
     tools/vcan-vm --timeout 1200 -- /work/main/.venv/bin/python bench/profile_vcan.py
         [--estimator kalman] [--sensor-rate 500] [--other-rate 2500] [--duration 10]
 
-The daemon runs as ``rtrate run`` with cProfile switched on once its service has started
+The daemon runs as ``rtrate run`` with cProfile (on CPU time) switched on once its service has started
 (the start-up -- imports, DBC, CRC tables -- is not what a frame costs) while canplayer
 plays the feed of bench/load_vcan.py; after its orderly stop the profile's own time per
 function is summed into the steps of a frame's way through the daemon and divided by the
@@ -86,9 +86,9 @@ def step_of(filename: str, function: str) -> str:
 
 # ``python -c`` program: rtrate's CLI with the profiler enabled from Service.start on
 _PROFILED_RTRATE = """
-import atexit, cProfile, sys
+import atexit, cProfile, sys, time
 from rtrate.daemon import service
-profile = cProfile.Profile()
+profile = cProfile.Profile(time.process_time)  # CPU time: the waits in recvmsg are not work
 start = service.Service.start
 def profiled_start(self):
     start(self)

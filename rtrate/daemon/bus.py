@@ -261,6 +261,18 @@ class LiveBus:
             self.healthy = True
         return frame
 
+    def recv_queued(self) -> CanFrame | None:
+        """The next wanted frame if one is queued, else None (never waits)."""
+        try:
+            raw = self._raw
+            while True:
+                frame = raw.read_queued() if raw is not None else self._bus_recv(0.0)
+                if frame is None or (self._filters_settled and raw is not None) \
+                        or self._wanted(frame):
+                    return frame
+        except Exception as err:
+            raise BusFault.from_error(err, "recv", self.settings.channel) from err
+
     def _recv_wanted(self, timeout_s: float) -> CanFrame | None:
         """After a dropped frame: the next wanted one within what is left of the timeout."""
         deadline = self._monotonic() + timeout_s

@@ -96,6 +96,14 @@ class RawCanSocket:
             return None
         return self._frame(raw, ancdata)
 
+    def read_queued(self) -> CanFrame | None:
+        """The next frame if one is queued, else None (never blocks)."""
+        try:
+            raw, ancdata, _, _ = self._sock.recvmsg(CANFD_MTU, _ANC_SIZE, _DONTWAIT)
+        except BlockingIOError:
+            return None
+        return self._frame(raw, ancdata)
+
     def _set_timeout(self, timeout_us: int) -> None:
         self._sock.setsockopt(_SOL_SOCKET, socket.SO_RCVTIMEO,
                               _TIMEVAL.pack(*divmod(timeout_us, 1_000_000)))

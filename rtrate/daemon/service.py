@@ -206,11 +206,11 @@ class Service:
         self._rx_errors_in_row = 0
         if frame is None:
             self._tick()
-        elif frame.timestamp_s < self.clock.time() - self.timing.shed_after_s \
-                and not frame.is_error_frame:
-            self._shed(frame)
         else:
-            self._on_frame(frame)
+            if frame.timestamp_s < self.clock.time() - self.timing.shed_after_s:
+                frame = self._shed(bus, frame)
+            if frame is not None:
+                self._on_frame(frame)
         if bus.kernel_drops != self._kernel_drops_seen:
             self._on_kernel_drops(bus.kernel_drops)
         if bus.healthy and not self._backoff.at_initial and self._bus is bus:
@@ -226,23 +226,43 @@ class Service:
         wait = min(self.timing.max_wait_s, due, self._next_status - mono)
         return max(0.0, wait)
 
-    def _shed(self, frame: CanFrame) -> None:
-        """A sensor frame too old when read: counted and skipped, the clock runs on to it."""
-        self.stats.rx_frames += 1
-        self.stats.shed += 1
-        if self._tap is not None:
-            self._tap.on_received(frame)
-        self._throttle.log("shed", self.clock.monotonic(), logging.WARNING,
-                           "the loop fell behind: sensor frames older than %.0f ms when read "
-                           "are shed (%d so far)", self.timing.shed_after_s * 1e3,
-                           self.stats.shed)
+    def _shed(self, bus: LiveBus, frame: CanFrame) -> CanFrame | None:
+        """The loop fell behind: skip the queued frames too old to matter, in one sweep.
+
+        Sensor frames older than ``shed_after_s`` are read and counted, not processed (error
+        frames are still handled: they carry bus-off); the output clock then runs on to the
+        last of them, so the gap never looks like a clock jump, and what it emits for those
+        past times is too old to send (counted as late). Returns the first frame young
+        enough to process, or None when the queue ran empty.
+        """
+        oldest_kept = self.clock.time() - self.timing.shed_after_s
+        shed = 0
+        last_t = frame.timestamp_s
+        tap = self._tap
+        try:
+            while frame is not None and frame.timestamp_s < oldest_kept:
+                if frame.is_error_frame:
+                    self._on_frame(frame)
+                else:
+                    shed += 1
+                    last_t = frame.timestamp_s
+                    if tap is not None:
+                        tap.on_received(frame)
+                frame = bus.recv_queued()
+        except BusFault as fault:
+            self._on_fault(fault)
+            frame = None
+        self.stats.rx_frames += shed
+        self.stats.shed += shed
         self.pipeline.note_shed(self.stats.shed)
-        # no gap may look like a clock jump: the output clock follows the shed frames;
-        # what it emits for their times is too old to send and is counted as late
-        t_s = frame.timestamp_s
-        if t_s > self._ref_t:
-            self._ref_t = t_s
-            self._emit(self._pipeline_call(lambda p: p.advance(t_s)), Cause.TICK)
+        self._throttle.log("shed", self.clock.monotonic(), logging.WARNING,
+                           "the loop fell behind: %d sensor frames older than %.0f ms when read "
+                           "were shed (%d so far)", shed, self.timing.shed_after_s * 1e3,
+                           self.stats.shed)
+        if shed and last_t > self._ref_t:
+            self._ref_t = last_t
+            self._emit(self._pipeline_call(lambda p: p.advance(last_t)), Cause.TICK)
+        return frame
 
     def _on_kernel_drops(self, total: int) -> None:
         new = total - self._kernel_drops_seen

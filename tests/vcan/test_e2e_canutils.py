@@ -87,6 +87,7 @@ from tests.support.vcan import (
     NOT_AVAILABLE,
     OUTPUT_IDS,
     PD_ID,
+    PI_ID,
     RATE_DATA_ID,
     RATE_ID,
     SENSOR_IDS,
@@ -603,3 +604,43 @@ def test_link_down_and_up_during_a_run_is_survived(
           f"{marks['reopened'] - marks['up_start']:.2f} s after up; {len(rate)} BRAKE_RATE "
           f"frames ({len(before)} frames before, {len(after)} after); silent on the bus for "
           f"{gap:.2f} s; tx dropped while down {stopped['dropped']}")
+
+
+def test_kernel_receive_queue_drops_are_counted_exactly(vcan_channel: str, tmp_path: Path) -> None:
+    """The daemon stopped (SIGSTOP) while 5,000 sensor frames arrive: its socket's receive
+    queue overflows; once it runs again, kernel drops (SO_RXQ_OVFL) + frames it read =
+    frames sent, and the drops are in its log and its stop line."""
+    iface = vcan_channel
+    config = write_config(tmp_path / "rtrate.yaml", iface)
+    daemon = DaemonProcess(config, cwd=tmp_path, timeout_s=START_TIMEOUT_S)
+    sent = 0
+    try:
+        daemon.signal(signal.SIGSTOP)
+        sock = open_raw(iface)
+        try:
+            payload = CAN_FRAME.pack(PI_ID | CAN_EFF_FLAG, 8, bytes(8))
+            for _ in range(5000):
+                try:
+                    sock.send(payload)
+                    sent += 1
+                except OSError as err:  # ENOBUFS: this sender's own queue; not sent
+                    if err.errno != errno.ENOBUFS:
+                        raise
+                    time.sleep(0.001)
+        finally:
+            sock.close()
+        daemon.signal(signal.SIGCONT)
+        daemon.wait_for(re.compile(r"the kernel dropped \d+ received frames"), WAIT_S)
+        time.sleep(2.0)  # it reads what was queued
+        rc = daemon.stop()
+    finally:
+        daemon.signal(signal.SIGCONT)
+        daemon.stop()
+    log = daemon.log()
+    assert rc == 0, log
+    figures = stop_figures(log)
+    assert figures, log
+    assert int(figures["kernel_drops"]) > 0, log
+    assert int(figures["kernel_drops"]) + int(figures["rx"]) == sent, (sent, figures)
+    print(f"\n{sent} frames sent while stopped: {figures['rx']} read, "
+          f"{figures['kernel_drops']} dropped by the kernel, {figures['shed']} shed")
