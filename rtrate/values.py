@@ -33,7 +33,6 @@ class CanFrame(NamedTuple):
     is_fd: bool = False
 
 
-
 class Quantity(Enum):
     """Which physical input a sensor frame carries."""
 
@@ -42,8 +41,7 @@ class Quantity(Enum):
     THETA_I = "theta_i"  # container gas temperature
 
 
-@dataclass(frozen=True, slots=True)
-class Sample:
+class Sample(NamedTuple):
     """One decoded, validated sensor value: ``value`` in Pa (pressures) or K (temperature)."""
 
     quantity: Quantity
@@ -59,6 +57,10 @@ class Measurement:
     to max_skew older, or newer when frames arrive out of order); ``theta_sensor_k`` is
     the latest fresh container temperature reading, or None when none is configured or
     it is stale.
+
+    Still a frozen dataclass (its callers use ``dataclasses.replace``): the pipeline
+    builds one only for an estimator without ``update_values`` and for
+    ``Pipeline.last_measurement``; per frame it passes ``MeasurementValues`` (rtrate.estimators.base).
     """
 
     timestamp_s: float
@@ -86,13 +88,15 @@ class RateStatus(IntEnum):
     NOT_AVAILABLE = 15
 
 
-@dataclass(frozen=True, slots=True)
-class Estimate:
+class Estimate(NamedTuple):
     """What an estimator makes of one measurement.
 
     ``rate_pa_s`` is what RATE_DpDt carries (dp_b/dt or dp_i/dt by configuration);
     ``pressure_pa`` is p_b = p_i + p_d (offset-corrected where the estimator does that).
-    ``health_bits`` uses the DIAG_Health bit layout of dbc/rtrate.dbc.
+    ``health_bits`` uses the DIAG_Health bit layout of dbc/rtrate.dbc. A named tuple, as
+    CanFrame is: one is made per PD frame, and built with ``tuple.__new__`` it costs a
+    third of a positional call, a tenth of a frozen slots dataclass (measured 0.18, 0.54
+    and 2.0 µs); its first eight fields are ``EstimateValues`` (rtrate.estimators.base).
     """
 
     timestamp_s: float

@@ -10,21 +10,19 @@ from __future__ import annotations
 import math
 
 from rtrate.config.model import Config
-from rtrate.estimators.base import EstimateValues
+from rtrate.estimators.base import EstimateValues, EstimatorBase
 from rtrate.estimators.lagcomp import lag_compensated_rate
 from rtrate.physics import LAMINAR_REYNOLDS_LIMIT, mass_flow_kg_s, viscosity_pa_s
 from rtrate.values import (
     HEALTH_LAMINAR_LIMIT,
     HEALTH_TEMP_SENSOR_USED,
-    Estimate,
     Health,
-    Measurement,
 )
 
 _OK, _DEGRADED = Health.OK, Health.DEGRADED  # bound once: an enum attribute lookup is slow
 
 
-class IsothermalEstimator:
+class IsothermalEstimator(EstimatorBase):
     """Reference estimator: the container is assumed to stay at ambient temperature.
 
     RATE_DpDt carries dp_i/dt, as in the paper (dp_b/dt with rate_output dpb_dt). The
@@ -57,13 +55,6 @@ class IsothermalEstimator:
         """The isothermal formula keeps no state (the lag compensation its last sample)."""
         self._last = None
 
-    def update(self, measurement: Measurement) -> Estimate:
-        """Rate, brake pressure and operating point for one paired measurement."""
-        return Estimate(*self.update_values(
-            measurement.timestamp_s, measurement.p_i_pa, measurement.p_d_pa,
-            measurement.theta_sensor_k, measurement.p_i_timestamp_s,
-        ))
-
     def update_values(
         self,
         t_s: float,
@@ -72,7 +63,7 @@ class IsothermalEstimator:
         theta_sensor_k: float | None,
         p_i_timestamp_s: float | None,
     ) -> EstimateValues:
-        """:meth:`update` on floats: the Estimate's fields as a tuple (ValuesEstimator)."""
+        """Rate, brake pressure and operating point for one paired measurement (floats)."""
         # dp_i/dt = K p_i p_d  (eq. 10)
         rate_i = self._k_per_pa_s * p_i_pa * p_d_pa
         rate_pa_s = self._lag_compensated(t_s, p_i_pa, p_d_pa, rate_i) if self._dpb_output else rate_i
