@@ -1,4 +1,4 @@
-"""The pipeline's output clock: keep-alives, RTRATE_DIAG periods and time jumps.
+"""The pipeline's output clock: when keep-alives, RTRATE_DIAG periods and restarts are due.
 
 Time is the frames' timestamps (and ``advance(t)`` from the daemon between frames)::
 
@@ -7,25 +7,52 @@ Time is the frames' timestamps (and ``advance(t)`` from the daemon between frame
     DIAG due        = t_start + k · diag_period
     restart         when t − t_last > timestamp_jump, or t < t_last − max_skew
 
-:class:`OutputClock` is the base of :class:`rtrate.pipeline.pipeline.Pipeline`: it owns the clock
-state and asks the pipeline, through three hooks, for the frames to send
-(``_rate_frame``, ``_diag_frames``) and to forget the inputs (``_reset_inputs``). Frames
-with ``_last_t <= t < _t_safe`` need no clock work; the pipeline checks that inline.
+:class:`OutputClock` says what is due, in order, as :class:`Due` values; the pipeline
+renders them into frames and forgets its inputs on a ``RESET``. Frames with
+``last_t <= t < t_safe`` need no clock work, and :meth:`OutputClock.tick` answers them first.
 """
 
 from __future__ import annotations
 
 import math
-from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from enum import Enum
+from typing import NamedTuple
 
 from rtrate.config.model import TimingConfig
-from rtrate.values import CanFrame, Estimate, RateStatus
+from rtrate.values import RateStatus
 
 
-class OutputClock(ABC):
+class DueKind(Enum):
+    """What the clock asks the pipeline for."""
+
+    RESET = "reset"  # forget the inputs (pairs, decoder counters, estimator)
+    KEEPALIVE = "keepalive"  # a BRAKE_RATE marker frame with ``status``
+    DIAG = "diag"  # the RTRATE_DIAG pages
+
+
+class Due(NamedTuple):
+    """One thing due at ``t_s``: ``status`` is a keep-alive's RATE_Status (else unused),
+    ``inputs_stale`` whether no pair arrived since the start or the last reset (for DIAG)."""
+
+    kind: DueKind
+    t_s: float
+    status: RateStatus = RateStatus.INITIALISING
+    inputs_stale: bool = False
+
+
+_NOTHING: tuple[Due, ...] = ()
+_RESET, _KEEPALIVE, _DIAG = DueKind.RESET, DueKind.KEEPALIVE, DueKind.DIAG
+
+
+class OutputClock:
     """Schedules the periodic output frames of a pipeline; see the module docstring."""
 
-    def _init_clock(self, timing: TimingConfig) -> None:
+    __slots__ = ("_diag_s", "_idle_status", "_jump_bound", "_jump_s", "_keepalive_s", "_last_pair_t",
+                 "_last_t", "_max_skew_s", "_next_diag_t", "_next_keepalive_t", "_stale_s",
+                 "_started", "_t_limit", "_t_safe")
+
+    def __init__(self, timing: TimingConfig) -> None:
         """Take the periods from ``timing``; the clocks start with the first frame."""
         self._stale_s = timing.stale_timeout_s
         self._keepalive_s = timing.keepalive_period_s
@@ -44,21 +71,8 @@ class OutputClock(ABC):
         self._t_limit = -math.inf  # min(_next_diag_t, _jump_bound)
         self._idle_status = RateStatus.INITIALISING  # keep-alive status while no pairs flow
 
-    # -- hooks ------------------------------------------------------------------------
-    @abstractmethod
-    def _rate_frame(self, t_s: float, estimate: Estimate | None, status: RateStatus) -> CanFrame:
-        """The BRAKE_RATE frame at ``t_s`` for ``estimate`` (None: markers) and ``status``."""
-
-    @abstractmethod
-    def _diag_frames(self, t_s: float) -> list[CanFrame]:
-        """The RTRATE_DIAG page frames at ``t_s``."""
-
-    @abstractmethod
-    def _reset_inputs(self) -> None:
-        """Forget the inputs' state (pairs, counters, estimator); sets ``_last_pair_t`` None."""
-
-    # -- clock ------------------------------------------------------------------------
-    def start(self, t_s: float) -> list[CanFrame]:
+    # -- what is due ------------------------------------------------------------------
+    def start(self, t_s: float) -> list[Due]:
         """Start the clocks at ``t_s`` (the daemon's start, or the first frame in replay)."""
         self._started = True
         self._last_t = t_s
@@ -67,11 +81,11 @@ class OutputClock(ABC):
         self._next_diag_t = t_s + self._diag_s
         return self.advance(t_s)
 
-    def advance(self, t_s: float) -> list[CanFrame]:
-        """Emit the periodic frames due up to ``t_s``: keep-alives and RTRATE_DIAG."""
+    def advance(self, t_s: float) -> list[Due]:
+        """What is due up to ``t_s``, in order: keep-alives (after a RESET when stale), DIAG."""
         if not self._started:
             return self.start(t_s)
-        out: list[CanFrame] = []
+        out: list[Due] = []
         while True:
             keepalive_due = self._keepalive_due()
             due = min(keepalive_due, self._next_diag_t)
@@ -79,11 +93,39 @@ class OutputClock(ABC):
                 self._set_bounds(due)
                 return out
             if keepalive_due <= self._next_diag_t:
-                out.append(self._keepalive(keepalive_due))
+                self._keepalive(keepalive_due, out)
             else:
-                out.extend(self._diag_frames(self._next_diag_t))
+                out.append(Due(_DIAG, self._next_diag_t, inputs_stale=self._last_pair_t is None))
                 self._next_diag_t += self._diag_s
 
+    def tick(self, t_s: float) -> Sequence[Due]:
+        """What is due at the timestamp ``t_s`` of a received frame (usually nothing)."""
+        if self._last_t <= t_s < self._t_safe:  # no clock work (see __init__)
+            self._last_t = t_s
+            return _NOTHING
+        last_t = self._last_t
+        # Time jumped (log concatenation, clock step): restart cleanly from here. Before the
+        # start that is the same as starting, and 0 <= t <= jump starts by way of advance().
+        if t_s >= last_t:
+            if t_s - last_t > self._jump_s:
+                return self._restart(t_s)
+            self._last_t = t_s
+        elif t_s < last_t - self._max_skew_s:
+            return self._restart(t_s)
+        due = min(self._keepalive_due(), self._next_diag_t)
+        if t_s >= due or not self._started:
+            return self.advance(t_s)
+        self._set_bounds(due)
+        return _NOTHING
+
+    def note_pair(self, t_s: float) -> None:
+        """Inputs are fresh at ``t_s``: the next keep-alive is due when they go stale."""
+        self._last_pair_t = t_s
+        due = t_s + self._stale_s
+        limit = self._t_limit
+        self._t_safe = due if due < limit else limit  # noqa: FURB136 (min(): +0.1 µs a pair)
+
+    # -- internals --------------------------------------------------------------------
     def _set_bounds(self, due: float) -> None:
         """``_t_safe`` and its parts, for the earliest periodic output ``due`` and ``_last_t``."""
         last_t = self._last_t
@@ -99,39 +141,17 @@ class OutputClock(ABC):
             return self._last_pair_t + self._stale_s
         return self._next_keepalive_t
 
-    def _keepalive(self, t_s: float) -> CanFrame:
+    def _keepalive(self, t_s: float, out: list[Due]) -> None:
         if self._last_pair_t is not None:
             # Inputs went stale: forget state so that nothing old is ever reused.
-            self._reset_inputs()
+            out.append(Due(_RESET, t_s))
+            self._last_pair_t = None
             self._idle_status = RateStatus.INVALID_INPUT
         self._next_keepalive_t = t_s + self._keepalive_s
-        return self._rate_frame(t_s, None, self._idle_status)
+        out.append(Due(_KEEPALIVE, t_s, self._idle_status))
 
-    def _restart(self, t_s: float) -> list[CanFrame]:
+    def _restart(self, t_s: float) -> list[Due]:
         """Time jumped (log concatenation, clock step): restart cleanly from ``t_s``."""
-        if self._last_pair_t is not None:
-            self._reset_inputs()
+        out = [Due(_RESET, t_s)] if self._last_pair_t is not None else []
         self._idle_status = RateStatus.INITIALISING
-        return self.start(t_s)
-
-    def _note_pair(self, t_s: float) -> None:
-        """Inputs are fresh at ``t_s``: the next keep-alive is due when they go stale."""
-        self._last_pair_t = t_s
-        self._t_safe = min(t_s + self._stale_s, self._t_limit)
-
-    def _clock(self, t: float) -> list[CanFrame]:
-        """The clock checks of a frame at ``t`` outside ``_last_t <= t < _t_safe``."""
-        last_t = self._last_t
-        # Time jumped (log concatenation, clock step): restart cleanly from here. Before the
-        # start that is the same as starting, and 0 <= t <= jump starts by way of advance().
-        if t >= last_t:
-            if t - last_t > self._jump_s:
-                return self._restart(t)
-            self._last_t = t
-        elif t < last_t - self._max_skew_s:
-            return self._restart(t)
-        due = min(self._keepalive_due(), self._next_diag_t)
-        if t >= due or not self._started:
-            return self.advance(t)
-        self._set_bounds(due)
-        return []
+        return out + self.start(t_s)

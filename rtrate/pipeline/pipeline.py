@@ -1,34 +1,40 @@
 """The pure estimation pipeline shared by replay and the live daemon.
 
-    CanFrame → FrameDecoder → Sample → Pairer → Measurement → Estimator → Estimate
+    CanFrame → FrameDecoder → value → Pairer → measurement → Estimator → estimate
              → BrakeRateEncoder → CanFrame (BRAKE_RATE), plus RTRATE_DIAG every diag period
 
 No I/O and no clock: time comes from the frames' timestamps (and from ``advance(t)``,
 which the daemon calls with the receive clock between frames), so the same frames give
 the same output frames, bit for bit, live and in replay.
 
-Per frame the steps hand each other floats, not objects: an input's compiled
-``decode_data`` gives the value, the pairer holds the PI value, an estimator with
-``update_values`` returns the Estimate's fields and ``encode_valid`` packs them; Sample,
-Measurement and Estimate are built only when asked for (other estimators get
-``update(Measurement)``). Clock work is skipped while ``_last_t <= t < _t_safe``; the
-clock itself (keep-alives, RTRATE_DIAG periods, time jumps) is pipeline_clock.py, the
-start-up compilation of inputs and outputs pipeline_setup.py.
+One path per frame, each step a call: the input's compiled ``decode_data`` gives the
+value (Pa or K), :meth:`Pairer.pair` the measurement's fields, the estimator's
+``update_values`` (:func:`rtrate.estimators.base.values_update`) the estimate's, and
+``encode_valid`` the BRAKE_RATE payload; a Measurement or an Estimate with all its fields
+is built only when asked for. The :class:`OutputClock` (clock.py) says which keep-alives,
+RTRATE_DIAG pages and resets are due; the pipeline renders them. setup.py compiles the
+inputs and outputs at start-up.
 """
 
 from __future__ import annotations
 
-import math
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 from rtrate.config.model import Config
 from rtrate.estimators import make_estimator
-from rtrate.estimators.base import ESTIMATOR_CODES, EstimateValues, Estimator
+from rtrate.estimators.base import (
+    ESTIMATOR_CODES,
+    EstimateValues,
+    Estimator,
+    MeasurementValues,
+    values_update,
+)
 from rtrate.matrix.diag import DiagEncoder, DiagSnapshot
 from rtrate.matrix.encode import BrakeRateEncoder
 from rtrate.matrix.layout import load_dbc
-from rtrate.pipeline.clock import OutputClock
+from rtrate.pipeline.clock import Due, DueKind, OutputClock
 from rtrate.pipeline.pairing import Pairer
 from rtrate.pipeline.setup import frame_decoder, output_layout
 from rtrate.values import (
@@ -49,11 +55,12 @@ _STATUS_OF_HEALTH = {
     Health.INITIALISING: RateStatus.INITIALISING,
 }
 # bound once: an enum attribute lookup is slow
-_OK, _VALID, _INITIALISING = Health.OK, RateStatus.VALID, RateStatus.INITIALISING
+_INITIALISING, _INVALID_INPUT = RateStatus.INITIALISING, RateStatus.INVALID_INPUT
 _P_I, _P_D, _THETA_I = Quantity.P_I, Quantity.P_D, Quantity.THETA_I
+_RESET, _KEEPALIVE = DueKind.RESET, DueKind.KEEPALIVE
 _KPA = 1e-3
 _ZERO_C_K = 273.15
-_new_tuple = tuple.__new__  # CanFrame(...) without the keyword-default handling
+_new_tuple = tuple.__new__  # CanFrame(...) without the keyword defaults: 0.2 µs a frame
 
 
 @dataclass(slots=True)
@@ -71,8 +78,8 @@ class PipelineCounters:
     bus_reopens: int = 0
 
 
-class Pipeline(OutputClock):
-    """Frames in, frames out; see the module docstring (the clock: pipeline_clock.py)."""
+class Pipeline:
+    """Frames in, frames out; see the module docstring."""
 
     def __init__(self, config: Config, estimator: Estimator | None = None) -> None:
         self.config = config
@@ -88,18 +95,23 @@ class Pipeline(OutputClock):
         self._diag_ext = diag_layout.is_extended
         self.rate_encoder = BrakeRateEncoder(rate_layout, can.brake_rate.data_id, can.brake_rate.e2e)
         self.diag_encoder = DiagEncoder(diag_layout, can.diag.data_id, can.diag.e2e)
-        self._encode_valid = self.rate_encoder.encode_valid
-        timing = config.timing
-        self.pairer = Pairer(timing.max_skew_s, timing.temperature_stale_s)
-        self._init_clock(timing)
+        self.pairer = Pairer(config.timing.max_skew_s, config.timing.temperature_stale_s)
+        self.clock = OutputClock(config.timing)
         self._min_p_i_pa = config.estimator.isothermal.min_p_i_pa
         self._channel = can.channel
         self._estimator_code = ESTIMATOR_CODES.get(self.estimator.name, 15)
-        self._update_values = getattr(self.estimator, "update_values", None)
+        # bound methods of the per-frame steps, looked up once
+        self._tick = self.clock.tick
+        self._note_pair = self.clock.note_pair
+        self._add_p_i = self.pairer.add_p_i
+        self._add_theta = self.pairer.add_theta
+        self._pair = self.pairer.pair
+        self._update_values = values_update(self.estimator)
+        self._encode_valid = self.rate_encoder.encode_valid
         # the totals that are not derived from the decoder's and the pairer's counts
         self._counters = PipelineCounters()
         self._status_counts = [0] * 16  # BRAKE_RATE frames per RATE_Status value
-        self._pair_values: tuple[float, float, float, float | None, float | None] | None = None
+        self._pair_values: MeasurementValues | None = None
         self._estimate_values: EstimateValues | Estimate | None = None
         self.last_data_frame: CanFrame | None = None  # the BRAKE_RATE frame of the last pair
         self._rate_layout = rate_layout
@@ -114,106 +126,90 @@ class Pipeline(OutputClock):
             by_id[sensor.layout.frame_id] = quantity
         self._p_i_value = inputs[_P_I].decode_data
         self._p_d_value = inputs[_P_D].decode_data
-        theta = inputs.get(_THETA_I)
-        self._has_theta = theta is not None
+        theta = inputs.get(_THETA_I)  # no identifier maps to THETA_I when it is None
         self._theta_value = theta.decode_data if theta is not None else lambda data: None
 
     # -- frames -----------------------------------------------------------------------
     def process(self, frame: CanFrame) -> list[CanFrame]:
         """Consume one received frame; return the frames to send, in order."""
         t, ident, data, extended, _, error_frame, remote_frame, fd_frame = frame
-        if self._last_t <= t < self._t_safe:
-            self._last_t = t
-            out: list[CanFrame] = []
-        else:
-            out = self._clock(t)
+        due = self._tick(t)
+        out = self._render(due) if due else []
         if not (error_frame or remote_frame or fd_frame):
             quantity = (self._ext_inputs if extended else self._std_inputs).get(ident)
             if quantity is _P_D:
-                return self._on_p_d(data, t, out)
+                p_d = self._p_d_value(data)
+                if p_d is not None:
+                    pair = self._pair(t, p_d)
+                    if pair is not None:
+                        out.append(self._publish(pair))
+                return out
             if quantity is _P_I:
                 p_i = self._p_i_value(data)
                 if p_i is not None:
                     if p_i >= self._min_p_i_pa:
-                        # Pairer.add_p_i(t, p_i), inline
-                        pairer = self.pairer
-                        pairer.p_i_timestamp_s = t
-                        pairer.p_i_pa = p_i
+                        self._add_p_i(t, p_i)
                     else:
                         self._counters.implausible += 1
                 return out
             if quantity is _THETA_I:
                 theta = self._theta_value(data)
                 if theta is not None:
-                    self.pairer.add_theta(t, theta)
+                    self._add_theta(t, theta)
                 return out
         # counted there: an error frame (a bus error), another id, an input's remote/FD frame
         self.decoder.decode(frame)
         return out
 
-    def _on_p_d(self, data: bytes, t: float, out: list[CanFrame]) -> list[CanFrame]:
-        p_d = self._p_d_value(data)
-        if p_d is None:
-            return out
-        # Pairer.pair(t), inline: the held PI sample no more than max_skew away
-        pairer = self.pairer
-        p_i_t = pairer.p_i_timestamp_s
-        if p_i_t is None or abs(t - p_i_t) > pairer.max_skew_s:
-            pairer.unpaired += 1
-            return out
-        p_i = pairer.p_i_pa
-        theta = pairer.theta_at(t) if self._has_theta else None
-        update_values = self._update_values
-        if update_values is None:
-            estimate = self.estimator.update(Measurement(t, p_i, p_d, theta, p_i_t))
-            self._pair_values = (t, p_i, p_d, theta, p_i_t)
-            return self._publish(t, estimate, out)
-        values = update_values(t, p_i, p_d, theta, p_i_t)
-        self._pair_values = (t, p_i, p_d, theta, p_i_t)
-        self._estimate_values = values
-        _, rate, pressure, temperature, health, _, _, _ = values
-        if health is _OK:
-            status = _VALID
-        else:
-            status = _STATUS_OF_HEALTH[health]
-            if status is _INITIALISING:
-                return self._publish(t, Estimate(*values), out)
-        try:
-            data, status = self._encode_valid(
-                rate * _KPA, pressure * _KPA, status, temperature - _ZERO_C_K
-            )
-        except (ValueError, OverflowError):  # not finite, or beyond a float once scaled
-            return self._publish(t, Estimate(*values), out)
-        # _note_pair(t), inline
-        self._last_pair_t = t
-        due = t + self._stale_s
-        limit = self._t_limit
-        self._t_safe = due if due < limit else limit  # noqa: FURB136 (min() costs a call)
-        self._last_status = status
-        self._status_counts[status] += 1
-        frame_out = _new_tuple(
-            CanFrame, (t, self._rate_id, data, self._rate_ext, self._channel, False, False, False)
-        )
-        self.last_data_frame = frame_out
-        out.append(frame_out)
-        return out
+    def start(self, t_s: float) -> list[CanFrame]:
+        """Start the clocks at ``t_s`` (the daemon's start; replay starts on its first frame)."""
+        return self._render(self.clock.start(t_s))
 
-    def _publish(self, t: float, estimate: Estimate, out: list[CanFrame]) -> list[CanFrame]:
-        """The BRAKE_RATE frame of one estimate, by the general rules."""
+    def advance(self, t_s: float) -> list[CanFrame]:
+        """The periodic frames due up to ``t_s``: keep-alives and RTRATE_DIAG."""
+        return self._render(self.clock.advance(t_s))
+
+    def _publish(self, pair: MeasurementValues) -> CanFrame:
+        """The BRAKE_RATE frame of one paired measurement's estimate.
+
+        INITIALISING sends the markers (the inputs are fresh all the same); an estimate
+        that cannot be encoded (not finite, or beyond a float once scaled) INVALID_INPUT,
+        and the inputs then do not count as fresh.
+        """
+        t = pair[0]
+        estimate = self._update_values(*pair)
+        self._pair_values = pair
         self._estimate_values = estimate
-        status = _STATUS_OF_HEALTH[estimate.health]
-        if status is RateStatus.INITIALISING:
-            # Still warming up; the inputs are fresh all the same.
+        status = _STATUS_OF_HEALTH[estimate[4]]
+        if status is _INITIALISING:
             self._note_pair(t)
-            frame_out = self._rate_frame(t, None, status)
-        elif not (math.isfinite(estimate.rate_pa_s) and math.isfinite(estimate.pressure_pa)
-                  and math.isfinite(estimate.temperature_k)):
-            frame_out = self._rate_frame(t, None, RateStatus.INVALID_INPUT)
+            frame_out = self._marker_frame(t, status)
         else:
-            self._note_pair(t)
-            frame_out = self._rate_frame(t, estimate, status)
+            try:
+                data, status = self._encode_valid(
+                    estimate[1] * _KPA, estimate[2] * _KPA, status, estimate[3] - _ZERO_C_K
+                )
+            except (ValueError, OverflowError):
+                frame_out = self._marker_frame(t, _INVALID_INPUT)
+            else:
+                self._note_pair(t)
+                self._last_status = status
+                self._status_counts[status] += 1
+                frame_out = _new_tuple(CanFrame, (t, self._rate_id, data, self._rate_ext,
+                                                  self._channel, False, False, False))
         self.last_data_frame = frame_out
-        out.append(frame_out)
+        return frame_out
+
+    def _render(self, due: Sequence[Due]) -> list[CanFrame]:
+        """The frames of what the clock says is due, in order; a RESET forgets the inputs."""
+        out: list[CanFrame] = []
+        for kind, t_s, status, inputs_stale in due:
+            if kind is _RESET:
+                self._reset_inputs()
+            elif kind is _KEEPALIVE:
+                out.append(self._marker_frame(t_s, status))
+            else:
+                out.extend(self._diag_frames(t_s, inputs_stale))
         return out
 
     # -- state ------------------------------------------------------------------------
@@ -301,41 +297,31 @@ class Pipeline(OutputClock):
 
     def stop_frame(self, t_s: float) -> CanFrame:
         """The last BRAKE_RATE frame on shutdown: NOT_AVAILABLE."""
-        return self._rate_frame(t_s, None, RateStatus.NOT_AVAILABLE)
+        return self._marker_frame(t_s, RateStatus.NOT_AVAILABLE)
 
-    # -- the clock's hooks: encoding, and forgetting the inputs ------------------------
+    # -- rendering, and forgetting the inputs -----------------------------------------
     def _reset_inputs(self) -> None:
         """Forget the inputs' state: pairs, decoder counters, the estimator."""
-        self._last_pair_t = None
         self.pairer.reset()
         self.decoder.reset_counters()
         self.estimator.reset()
         self._counters.resets += 1
 
-    def _rate_frame(self, t_s: float, estimate: Estimate | None, status: RateStatus) -> CanFrame:
-        if estimate is None:
-            data = self.rate_encoder.encode(None, None, status, None)
-        else:
-            data, saturated = self.rate_encoder.encode_checked(
-                estimate.rate_pa_s * _KPA,
-                estimate.pressure_pa * _KPA,
-                status,
-                estimate.temperature_k - _ZERO_C_K,
-            )
-            if saturated and status is RateStatus.VALID:
-                status = RateStatus.DEGRADED
-                data = self.rate_encoder.reencode_status(data, status)
+    def _marker_frame(self, t_s: float, status: RateStatus) -> CanFrame:
+        """A BRAKE_RATE frame with no estimate: the markers of ``status``."""
+        data = self.rate_encoder.encode(None, None, status, None)
         self._last_status = status
         self._status_counts[status] += 1
         return CanFrame(t_s, self._rate_id, data, self._rate_ext, self._channel)
 
-    def _diag_frames(self, t_s: float) -> list[CanFrame]:
+    def _diag_frames(self, t_s: float, inputs_stale: bool) -> list[CanFrame]:
+        """The RTRATE_DIAG pages at ``t_s``; ``inputs_stale``: no pair since start or reset."""
         estimate = self.last_estimate
         counters = self._counters  # plus what the decoder counts
         decoder = self.decoder
         rejected = decoder.rejected_frames
         bits = self._sticky_bits | (estimate.health_bits if estimate else 0)
-        if self._last_pair_t is None:
+        if inputs_stale:
             bits |= HEALTH_INPUTS_STALE
         self._sticky_bits = 0
         snapshot = DiagSnapshot(
