@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from rtrate.config.model import TimingConfig
 from rtrate.pipeline.clock import Due, DueKind, OutputClock
 from rtrate.values import RateStatus
@@ -63,3 +66,34 @@ def test_a_time_jump_restarts_and_resets_only_while_pairs_flow() -> None:
     assert clock.tick(4.99) == [Due(KEEPALIVE, 4.99, RateStatus.INITIALISING)]
     # backwards within max_skew: nothing due
     assert clock.tick(4.989) == ()
+
+
+steps = st.lists(
+    st.tuples(
+        st.one_of(st.floats(0.0, 0.003), st.floats(-0.004, 0.0), st.floats(0.0, 2.0)),
+        st.booleans(),
+    ),
+    max_size=300,
+)
+
+
+@settings(derandomize=True, database=None, deadline=None, max_examples=300)
+@given(steps)
+def test_skipping_tick_inside_the_quiet_window_changes_nothing(moves: list[tuple[float, bool]]) -> None:
+    """The pipeline's shortcut (last_t <= t < quiet_until: set last_t) equals calling tick."""
+    every, skipping = OutputClock(TIMING), OutputClock(TIMING)
+    t = 100.0
+    for dt, paired in moves:
+        t += dt
+        expected = list(every.tick(t))
+        if skipping.last_t <= t < skipping.quiet_until:
+            skipping.last_t = t
+            got: list[Due] = []
+        else:
+            got = list(skipping.tick(t))
+        assert got == expected
+        assert expected or every.last_t == skipping.last_t
+        if paired:
+            every.note_pair(t)
+            skipping.note_pair(t)
+    assert every.advance(t + 1.0) == skipping.advance(t + 1.0)

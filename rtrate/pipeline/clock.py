@@ -8,8 +8,9 @@ Time is the frames' timestamps (and ``advance(t)`` from the daemon between frame
     restart         when t − t_last > timestamp_jump, or t < t_last − max_skew
 
 :class:`OutputClock` says what is due, in order, as :class:`Due` values; the pipeline
-renders them into frames and forgets its inputs on a ``RESET``. Frames with
-``last_t <= t < t_safe`` need no clock work, and :meth:`OutputClock.tick` answers them first.
+renders them into frames and forgets its inputs on a ``RESET``. Nothing is due for a
+frame with ``last_t <= t < quiet_until``: a caller may skip :meth:`OutputClock.tick` for
+it and set ``last_t = t``, which is all that tick would change but for the window.
 """
 
 from __future__ import annotations
@@ -49,8 +50,8 @@ class OutputClock:
     """Schedules the periodic output frames of a pipeline; see the module docstring."""
 
     __slots__ = ("_diag_s", "_idle_status", "_jump_bound", "_jump_s", "_keepalive_s", "_last_pair_t",
-                 "_last_t", "_max_skew_s", "_next_diag_t", "_next_keepalive_t", "_stale_s",
-                 "_started", "_t_limit", "_t_safe")
+                 "_max_skew_s", "_next_diag_t", "_next_keepalive_t", "_stale_s", "_started",
+                 "_t_limit", "last_t", "quiet_until")
 
     def __init__(self, timing: TimingConfig) -> None:
         """Take the periods from ``timing``; the clocks start with the first frame."""
@@ -60,13 +61,13 @@ class OutputClock:
         self._jump_s = timing.timestamp_jump_s
         self._max_skew_s = timing.max_skew_s
         self._started = False
-        self._last_t = 0.0
+        self.last_t = 0.0  # the latest frame's timestamp (or the start's)
         self._last_pair_t: float | None = None  # None: no valid pair since start/reset
         self._next_keepalive_t = 0.0
         self._next_diag_t = 0.0
-        # Frames with _last_t <= t < _t_safe need no clock work: _t_safe is the earliest
-        # periodic output and at most _jump_bound, below which t - _last_t <= timestamp_jump_s.
-        self._t_safe = -math.inf
+        # Frames with last_t <= t < quiet_until need no clock work: quiet_until is the earliest
+        # periodic output and at most _jump_bound, below which t - last_t <= timestamp_jump_s.
+        self.quiet_until = -math.inf
         self._jump_bound = -math.inf
         self._t_limit = -math.inf  # min(_next_diag_t, _jump_bound)
         self._idle_status = RateStatus.INITIALISING  # keep-alive status while no pairs flow
@@ -75,7 +76,7 @@ class OutputClock:
     def start(self, t_s: float) -> list[Due]:
         """Start the clocks at ``t_s`` (the daemon's start, or the first frame in replay)."""
         self._started = True
-        self._last_t = t_s
+        self.last_t = t_s
         self._last_pair_t = None
         self._next_keepalive_t = t_s
         self._next_diag_t = t_s + self._diag_s
@@ -100,16 +101,13 @@ class OutputClock:
 
     def tick(self, t_s: float) -> Sequence[Due]:
         """What is due at the timestamp ``t_s`` of a received frame (usually nothing)."""
-        if self._last_t <= t_s < self._t_safe:  # no clock work (see __init__)
-            self._last_t = t_s
-            return _NOTHING
-        last_t = self._last_t
+        last_t = self.last_t
         # Time jumped (log concatenation, clock step): restart cleanly from here. Before the
         # start that is the same as starting, and 0 <= t <= jump starts by way of advance().
         if t_s >= last_t:
             if t_s - last_t > self._jump_s:
                 return self._restart(t_s)
-            self._last_t = t_s
+            self.last_t = t_s
         elif t_s < last_t - self._max_skew_s:
             return self._restart(t_s)
         due = min(self._keepalive_due(), self._next_diag_t)
@@ -123,17 +121,17 @@ class OutputClock:
         self._last_pair_t = t_s
         due = t_s + self._stale_s
         limit = self._t_limit
-        self._t_safe = due if due < limit else limit  # noqa: FURB136 (min(): +0.1 µs a pair)
+        self.quiet_until = due if due < limit else limit  # noqa: FURB136 (min() costs a call)
 
     # -- internals --------------------------------------------------------------------
     def _set_bounds(self, due: float) -> None:
-        """``_t_safe`` and its parts, for the earliest periodic output ``due`` and ``_last_t``."""
-        last_t = self._last_t
+        """``quiet_until`` and its parts, for the earliest periodic output ``due`` and ``last_t``."""
+        last_t = self.last_t
         bound = last_t + 0.5 * self._jump_s
         # t < bound then gives t - last_t <= jump (rounding is monotonic), for any later last_t
         self._jump_bound = bound if bound - last_t <= self._jump_s else last_t
         self._t_limit = min(self._next_diag_t, self._jump_bound)
-        self._t_safe = min(due, self._jump_bound)
+        self.quiet_until = min(due, self._jump_bound)
 
     def _keepalive_due(self) -> float:
         if self._last_pair_t is not None:

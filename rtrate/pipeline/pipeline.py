@@ -133,8 +133,12 @@ class Pipeline:
     def process(self, frame: CanFrame) -> list[CanFrame]:
         """Consume one received frame; return the frames to send, in order."""
         t, ident, data, extended, _, error_frame, remote_frame, fd_frame = frame
-        due = self._tick(t)
-        out = self._render(due) if due else []
+        clock = self.clock
+        if clock.last_t <= t < clock.quiet_until:  # nothing due (clock.py): 0.1 µs a frame
+            clock.last_t = t
+            out: list[CanFrame] = []
+        else:
+            out = self._render(self._tick(t))
         if not (error_frame or remote_frame or fd_frame):
             quantity = (self._ext_inputs if extended else self._std_inputs).get(ident)
             if quantity is _P_D:
