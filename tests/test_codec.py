@@ -11,8 +11,9 @@ from cantools.database.can import Database
 
 from rtrate.errors import DbcError
 from rtrate.matrix.decode import FrameDecoder, SensorDecoder, Verdict
+from rtrate.matrix.diag import DiagEncoder, DiagSnapshot
 from rtrate.matrix.e2e import e2e_crc
-from rtrate.matrix.encode import BrakeRateEncoder, DiagEncoder, DiagSnapshot
+from rtrate.matrix.encode import BrakeRateEncoder
 from rtrate.matrix.layout import ByteOrder, MessageLayout, compile_message, load_dbc
 from rtrate.values import CanFrame, Quantity, RateStatus
 

@@ -5,7 +5,7 @@ For a frame of a configured input the first rule that applies gives the verdict:
 1. remote frame → ``remote_frame``; CAN FD frame → ``fd_frame``
 2. payload length differs from the DBC's → ``bad_length``
 3. (E2E enabled) CRC in byte 7 wrong → ``crc_error``; discarded, the counter does not advance
-4. (E2E enabled) alive counter, :class:`rtrate.matrix.e2e.AliveCounterChecker` → ``counter_repeated``
+4. (E2E enabled) alive counter, :func:`rtrate.matrix.e2e.counter_verdict` → ``counter_repeated``
    or ``counter_jump``, discarded (a gap of 1 to 3 frames is valid, the gap counted lost)
 5. J1939 raw value of the measurement → ``reserved``, ``error_indicator`` or
    ``not_available`` (the counter has advanced: the frame itself was intact)

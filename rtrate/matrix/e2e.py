@@ -170,18 +170,3 @@ class AliveCounterChecker:
         self._last = counter
         self.lost_frames += lost
         return verdict
-
-
-class AliveCounter:
-    """Sender side of the alive counter: 0, 1, ..., 15, 0, ..."""
-
-    __slots__ = ("_next",)
-
-    def __init__(self) -> None:
-        self._next = 0
-
-    def next(self) -> int:
-        """The counter value for the next frame."""
-        value = self._next
-        self._next = (value + 1) & 0x0F
-        return value

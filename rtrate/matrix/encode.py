@@ -1,4 +1,4 @@
-"""Estimates → BRAKE_RATE payloads (CAN-MATRIX.md); RTRATE_DIAG is diag.py, re-exported here.
+"""Estimates → BRAKE_RATE payloads (CAN-MATRIX.md); RTRATE_DIAG is diag.py.
 
 Values are rounded to the signal resolution (halves up) and saturated inside the DBC's
 valid range, which never reaches a J1939 reserved raw value; saturation is reported so the
@@ -20,13 +20,10 @@ import math
 from collections.abc import Callable
 
 from rtrate.errors import DbcError
-from rtrate.matrix.diag import DiagEncoder, DiagSnapshot
 from rtrate.matrix.e2e import E2E_FIELDS, crc_tables
 from rtrate.matrix.layout import ByteOrder, MessageLayout, SignalLayout, UnitKind
 from rtrate.matrix.signals import E2EStamp, scaled_signal
 from rtrate.values import RateStatus
-
-__all__ = ["BrakeRateEncoder", "DiagEncoder", "DiagSnapshot"]  # the DIAG pair: diag.py
 
 _KPA_PA = 1e3
 _ZERO_C_K = 273.15
