@@ -109,15 +109,10 @@ class DiagEncoder:
         for index, kind, scaled, signal, start, what in fields:
             value = snapshot[index]
             if scaled is not None:
-                if type(value) is float and value - value == 0.0:  # finite: ScaledSignal.raw inline
-                    raw = math.floor(value * scaled.gain + scaled.bias + 0.5)
-                    raw = scaled.raw_lo if raw < scaled.raw_lo else min(raw, scaled.raw_hi)
-                elif isinstance(value, float) and not math.isfinite(value):
+                if isinstance(value, float) and not math.isfinite(value):
                     raw = (1 << signal.length) - 1  # J1939 "not available"
                 else:
                     raw = scaled.raw(value, what)[0]
-            elif type(value) is int and kind == _COUNTER and value >= 0:
-                raw = value % (signal.raw_max + 1)
             else:
                 if isinstance(value, bool) or not isinstance(value, int):
                     raise TypeError(f"{what} is {value!r}; expected an int")
