@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
+from rtrate.config.schema import build, to_plain
 from rtrate.errors import ScenarioError
 from rtrate.sim.params import Scenario
 from rtrate.sim.scenarios import bundled_names, list_scenarios, load_scenario
-from rtrate.sim.schema import build, to_plain
 
 EXPECTED = {"paper", "emergency", "slow_ramp", "release", "abs", "hs_mismatch", "pd_offset",
             "lost_frames"}

@@ -6,14 +6,13 @@ rejected; relative paths resolve against the config file's directory. SI units i
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from rtrate.config.schema import Section
+from rtrate.config.schema import Section, load_yaml
 from rtrate.errors import ConfigError
 from rtrate.physics import (
     Gas,
@@ -148,24 +147,6 @@ class Config:
         return rate_coefficient(r_s, self.device.volume_m3, self.ambient.temperature_k, self.gas)
 
 
-class _Loader(yaml.SafeLoader):
-    """SafeLoader that also reads ``4e-5``/``8.0e5`` as floats (YAML 1.2 style), not strings."""
-
-
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(
-        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
-        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
-        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
-        |[-+]?\.(?:inf|Inf|INF)
-        |\.(?:nan|NaN|NAN))$""",
-        re.VERBOSE,
-    ),
-    list("-+0123456789."),
-)
-
-
 def load_config(path: Path | str) -> Config:
     """Read and validate a config file; raises ConfigError naming the key path."""
     path = Path(path)
@@ -180,7 +161,7 @@ def parse_config(text: str, source: Path | None = None) -> Config:
     """Validate YAML text; relative paths resolve against ``source``'s directory (else cwd)."""
     where = str(source) if source else "<config>"
     try:
-        document = yaml.load(text, Loader=_Loader)  # safe: _Loader is a SafeLoader subclass
+        document = load_yaml(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     if args.dump_scenario:
         import yaml
 
-        from rtrate.sim.schema import to_plain
+        from rtrate.config.schema import to_plain
 
         sys.stdout.write(yaml.safe_dump(to_plain(scenario), sort_keys=False))
         return 0

@@ -15,10 +15,10 @@ from types import MappingProxyType
 from typing import Any
 
 from rtrate import __version__
+from rtrate.config.schema import to_plain
 from rtrate.errors import RtrateError
 from rtrate.logs.files import CandumpWriter
 from rtrate.sim.params import VALVE_STATES
-from rtrate.sim.schema import to_plain
 from rtrate.sim.simulation import TRUTH_COLUMNS, SimResult, nominal_device
 
 UNITS = MappingProxyType({

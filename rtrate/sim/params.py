@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from rtrate.sim.schema import (
+from rtrate.config.schema import (
     check_number,
     choice,
     custom,
@@ -21,6 +21,7 @@ from rtrate.sim.schema import (
     section,
     text,
 )
+from rtrate.errors import ScenarioError
 
 DEFAULT_T0_S = 1_700_000_000.0  # log timestamp of simulation time 0 (fixed: same bytes)
 VALVE_STATES = ("hold", "apply", "exhaust")
@@ -29,12 +30,25 @@ MAX_EXTENDED_ID = 0x1FFFFFFF
 TUBE_GAS_MODES = ("upstream", "ambient", "ntu")  # gas temperature in and out of the tube
 
 
+def scenario_error(path: str, message: str) -> ScenarioError:
+    """The schema's errors for scenarios (rtrate.config.schema.ErrorFactory)."""
+    return ScenarioError(f"{path}: {message}" if path else message)
+
+
+def _fail(path: str, value: Any, expected: str) -> Exception:
+    return fail(path, value, expected, scenario_error)
+
+
+def _number(value: Any, path: str, meta: dict[str, Any]) -> float | None:
+    return check_number(value, path, meta, scenario_error)
+
+
 def _pairs(value: Any, path: str, what: str) -> list[Any]:
     if not isinstance(value, list):
-        raise fail(path, value, f"a list of {what}")
+        raise _fail(path, value, f"a list of {what}")
     for index, item in enumerate(value):
         if not isinstance(item, list) or len(item) != 2:
-            raise fail(f"{path}[{index}]", item, f"a pair {what}")
+            raise _fail(f"{path}[{index}]", item, f"a pair {what}")
     return value
 
 
@@ -43,12 +57,12 @@ def parse_schedule(value: Any, path: str) -> tuple[tuple[float, str], ...]:
     out: list[tuple[float, str]] = []
     for index, (t_raw, state) in enumerate(_pairs(value, path, "[time_s, state]")):
         item = f"{path}[{index}]"
-        t_s = check_number(t_raw, f"{item}[0]", {"lo": 0.0, "unit": "s"})
+        t_s = _number(t_raw, f"{item}[0]", {"lo": 0.0, "unit": "s"})
         assert t_s is not None
         if out and t_s <= out[-1][0]:
-            raise fail(f"{item}[0]", t_raw, f"a time after {out[-1][0]:g} s (strictly increasing)")
+            raise _fail(f"{item}[0]", t_raw, f"a time after {out[-1][0]:g} s (strictly increasing)")
         if not isinstance(state, str) or state not in VALVE_STATES:
-            raise fail(f"{item}[1]", state, f"one of {', '.join(VALVE_STATES)}")
+            raise _fail(f"{item}[1]", state, f"one of {', '.join(VALVE_STATES)}")
         out.append((t_s, state))
     return tuple(out)
 
@@ -58,8 +72,8 @@ def parse_outages(value: Any, path: str) -> tuple[tuple[float, float], ...]:
     out: list[tuple[float, float]] = []
     for index, (start, duration) in enumerate(_pairs(value, path, "[start_s, duration_s]")):
         item = f"{path}[{index}]"
-        s = check_number(start, f"{item}[0]", {"lo": 0.0, "unit": "s"})
-        d = check_number(duration, f"{item}[1]", {"lo": 0.0, "lo_open": True, "unit": "s"})
+        s = _number(start, f"{item}[0]", {"lo": 0.0, "unit": "s"})
+        d = _number(duration, f"{item}[1]", {"lo": 0.0, "lo_open": True, "unit": "s"})
         assert s is not None and d is not None
         out.append((s, d))
     return tuple(out)
@@ -73,8 +87,8 @@ def parse_messages(value: Any, path: str) -> tuple[tuple[int, float], ...]:
         if isinstance(can_id, bool) or not isinstance(can_id, int) or not (
             0 <= can_id <= MAX_EXTENDED_ID
         ):
-            raise fail(f"{item}[0]", can_id, "a 29-bit identifier 0..0x1FFFFFFF")
-        p = check_number(period, f"{item}[1]", {"lo": 1e-3, "hi": 10.0, "unit": "s"})
+            raise _fail(f"{item}[0]", can_id, "a 29-bit identifier 0..0x1FFFFFFF")
+        p = _number(period, f"{item}[1]", {"lo": 1e-3, "hi": 10.0, "unit": "s"})
         assert p is not None
         out.append((can_id, p))
     return tuple(out)

@@ -16,9 +16,9 @@ from typing import Any
 
 import yaml
 
+from rtrate.config.schema import build, describe, load_yaml
 from rtrate.errors import ScenarioError
-from rtrate.sim.params import Scenario
-from rtrate.sim.schema import build, describe
+from rtrate.sim.params import Scenario, scenario_error
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "scenarios"
 SENSOR_IDS = frozenset((0x0CFF5080, 0x0CFF5181, 0x18FF5282, 0x0CFF6090, 0x18FF6190))
@@ -41,7 +41,7 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     except OSError as err:
         raise ScenarioError(f"{path}: cannot read scenario file: {err.strerror}") from err
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
     except yaml.YAMLError as err:
         raise ScenarioError(f"{path}: not valid YAML: {err}") from err
     if data is None:
@@ -100,7 +100,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not sep or not all(parts):
         raise ScenarioError(f"--set {text!r}: expected key.path=value")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else None
+        value = load_yaml(raw) if raw.strip() else None
     except yaml.YAMLError as err:
         raise ScenarioError(f"--set {text!r}: value is not valid YAML: {err}") from err
     return parts, value
@@ -134,7 +134,7 @@ def load_scenario(ref: str | Path, overrides: Sequence[str] = ()) -> Scenario:
 
 def scenario_from_tree(tree: Mapping[str, Any]) -> Scenario:
     """Validate a raw scenario tree into a :class:`Scenario` (including cross-field rules)."""
-    scenario = build(Scenario, tree)
+    scenario = build(Scenario, tree, error=scenario_error)
     check_consistency(scenario)
     return scenario
 
