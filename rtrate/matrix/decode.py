@@ -5,7 +5,7 @@ For a frame of a configured input the first rule that applies gives the verdict:
 1. remote frame → ``remote_frame``; CAN FD frame → ``fd_frame``
 2. payload length differs from the DBC's → ``bad_length``
 3. (E2E enabled) CRC in byte 7 wrong → ``crc_error``; discarded, the counter does not advance
-4. (E2E enabled) alive counter, :class:`rtrate.matrix.e2e.AliveCounterChecker` → ``counter_repeated``
+4. (E2E enabled) alive counter, :func:`rtrate.matrix.e2e.counter_verdict` → ``counter_repeated``
    or ``counter_jump``, discarded (a gap of 1 to 3 frames is valid, the gap counted lost)
 5. J1939 raw value of the measurement → ``reserved``, ``error_indicator`` or
    ``not_available`` (the counter has advanced: the frame itself was intact)
@@ -20,6 +20,8 @@ Per frame, :attr:`SensorDecoder.decode_data` runs a path compiled at start-up fo
 matrix's layout (E2E, the value unsigned Intel in bytes 0-1, the alive counter in the low
 nibble of byte 6; table-driven CRC); any frame it cannot accept as plainly valid, and every
 frame of another layout, goes to the general path, which applies the rules above in order.
+The compiled path costs a sixth of the general one (measured 0.8 against 4.8 µs a frame);
+tests/test_fast_paths.py pins the two to each other.
 """
 
 from __future__ import annotations
