@@ -6,10 +6,12 @@ receive filters and the error-frame mask, and shuts it down. Per frame, though, 
 attributes and a software filter pass, and its ``send`` another ``select`` and a new
 ``Message``; under emulation (the gateway-class CPU of ``make test-vcan``) receiving was
 the largest part of the daemon's CPU per sensor frame (bench/README.md, "Profile of the
-live daemon"). Here a frame is one blocking ``recvmsg`` and one ``struct`` unpack -- the
-wait for the next deadline is the socket's own receive timeout (``SO_RCVTIMEO``, set only
-when it has to change), so a frame that is already queued costs no extra ``poll`` -- and a
-send is one ``struct`` pack and one ``send`` with ``MSG_DONTWAIT``.
+live daemon"). Here receiving a frame is one ``poll`` (until the frame or the loop's next
+deadline; it returns at once while frames are queued) and one ``recvmsg`` with
+``MSG_DONTWAIT``, parsed with one ``struct`` unpack; sending is one ``struct`` pack and one
+``send`` with ``MSG_DONTWAIT``. (The socket's own ``SO_RCVTIMEO`` would save the ``poll``,
+but the kernel counts it in jiffies -- 4 ms steps at HZ=250 -- too coarse for a 10 ms
+keep-alive held to ±2 ms.)
 
 The kernel's receive stamp (``SO_TIMESTAMPNS``, which python-can enabled) becomes
 :func:`kernel_stamp_s`: cut to the microsecond in integers as candump does, the double
@@ -27,6 +29,7 @@ struct can_frame (linux/can.h), 16 bytes: u32 can_id (flags in bits 29..31), u8 
 
 from __future__ import annotations
 
+import select
 import socket
 import struct
 
@@ -43,7 +46,6 @@ CANFD_MTU = 72
 
 _FRAME = struct.Struct("=IB3x")  # can_id, len; the data follows at offset 8
 _TIMESPEC = struct.Struct("@ll")
-_TIMEVAL = struct.Struct("@ll")
 _COUNT = struct.Struct("@I")
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_COUNT.size)
 _TX = struct.Struct("=IB3x8s")
@@ -72,8 +74,8 @@ class RawCanSocket:
         self._sock = sock
         self._channel = channel
         sock.setsockopt(_SOL_SOCKET, SO_RXQ_OVFL, 1)
-        self._timeout_us = 0  # SO_RCVTIMEO as set (µs)
-        self._set_timeout(1000)  # never 0, which means "wait forever"
+        self._poll = select.poll()
+        self._poll.register(sock.fileno(), select.POLLIN)
         # frames the kernel dropped because this socket's receive queue was full: the
         # kernel's running total since the socket was made (sent only when non-zero)
         self.kernel_drops = 0
@@ -83,18 +85,10 @@ class RawCanSocket:
 
         Raises OSError as the socket reports it (ENETDOWN when the link goes down, ...).
         """
-        # SO_RCVTIMEO in whole µs, at least 1 (0 would mean "wait forever"); changed only
-        # when the wait is shorter than the one set, or more than 1 ms longer: a wait that
-        # ends early costs one more wake-up, a setsockopt per frame would cost more
-        timeout_us = int(timeout_s * 1e6) + 1
-        current = self._timeout_us
-        if timeout_us < current or timeout_us > current + 1000:
-            self._set_timeout(timeout_us)
-        try:
-            raw, ancdata, _, _ = self._sock.recvmsg(CANFD_MTU, _ANC_SIZE)
-        except BlockingIOError:  # SO_RCVTIMEO passed with nothing queued
+        # poll counts in milliseconds and rounds up: a deadline is never met early
+        if not self._poll.poll(timeout_s * 1e3):
             return None
-        return self._frame(raw, ancdata)
+        return self.read_queued()
 
     def read_queued(self) -> CanFrame | None:
         """The next frame if one is queued, else None (never blocks)."""
@@ -103,11 +97,6 @@ class RawCanSocket:
         except BlockingIOError:
             return None
         return self._frame(raw, ancdata)
-
-    def _set_timeout(self, timeout_us: int) -> None:
-        self._sock.setsockopt(_SOL_SOCKET, socket.SO_RCVTIMEO,
-                              _TIMEVAL.pack(*divmod(timeout_us, 1_000_000)))
-        self._timeout_us = timeout_us
 
     def _frame(self, raw: bytes, ancdata: list[tuple[int, int, bytes]]) -> CanFrame:
         can_id, length = _FRAME.unpack_from(raw)

@@ -7,18 +7,14 @@ What is compared, and why it proves live == replay
 ``rtrate simulate`` writes a sensor log (paper scenario, 2 s, with the simulator's
 unrelated vehicle traffic). ``canplayer`` plays it into the interface at its real pace while
 ``rtrate run`` (a subprocess with a temporary config: socketcan, the vcan interface, the
-absolute DBC path) serves the interface. Three recorders listen on the same interface:
+absolute DBC path) serves the interface. Two recorders listen on the same interface, both
+``candump -L`` (C: under emulation a Python recorder would take the CPU the daemon needs):
 
-* ``candump -L`` on the BRAKE_RATE and RTRATE_DIAG ids: what rtrate sent (the comparison's
-  "live" side);
-* a raw AF_CAN socket in this test on the PI/PD ids: the sensor frames exactly as the daemon
-  received them. The kernel stamps a frame once (at netif_rx) and every socket gets that
-  stamp, so this socket sees the daemon's receive timestamps; they are converted with the
-  daemon's own ``kernel_stamp_s`` (rounded to 1 us), which gives the daemon's pipeline times
-  bit for bit;
-* ``candump -L`` on the PI/PD ids: a cross-check that the raw recorder lost nothing (the same
-  frames in the same order) and that a candump recording carries the daemon's own times:
-  candump cuts the kernel stamp to 1 us and so does the daemon, so the two agree exactly.
+* on the BRAKE_RATE and RTRATE_DIAG ids: what rtrate sent (the comparison's "live" side);
+* on the PI/PD ids: the sensor frames exactly as the daemon received them. The kernel stamps
+  a frame once (at netif_rx) and every socket gets that stamp; candump prints it cut to the
+  microsecond, and the daemon cuts it the same way (``rtrate.daemon.rawcan.kernel_stamp_s``),
+  so this recording carries the daemon's pipeline times bit for bit.
 
 ``rtrate replay RECEIVED.log --start T`` then runs the pipeline over the received frames,
 starting its output clock at the ``T`` the daemon logged ("output clock started at T").
@@ -62,10 +58,7 @@ import os
 import re
 import shutil
 import signal
-import socket
-import struct
 import subprocess
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -77,7 +70,6 @@ import pytest
 
 from tests.support.vcan import (
     CAN_EFF_FLAG,
-    CAN_EFF_MASK,
     CAN_FRAME,
     DBC,
     DEGRADED,
@@ -91,9 +83,6 @@ from tests.support.vcan import (
     RATE_DATA_ID,
     RATE_ID,
     SENSOR_IDS,
-    SO_RXQ_OVFL,
-    SO_TIMESTAMPNS,
-    TIMESPEC,
     VALID,
     Candump,
     DaemonProcess,
@@ -164,65 +153,12 @@ def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT
         time.sleep(0.01)
 
 
-class RawRecorder:
-    """A raw CAN socket in a thread: frames with the kernel receive stamp, as the daemon sees it.
-
-    ``Frame.t`` is the daemon's pipeline time of the frame: the kernel stamp converted by the
-    daemon's own ``rtrate.daemon.rawcan.kernel_stamp_s``. The thread only stores what it reads (emulated CPUs are slow); conversion comes
-    at ``stop``. ``ENETDOWN`` (interface taken down) is counted and reading goes on.
-    """
-
-    def __init__(self, iface: str, ids: tuple[int, ...]) -> None:
-        self.iface = iface
-        self.drops = 0
-        self.netdown = 0
-        self.last_stale_s = 0.0  # kernel time of the latest INVALID_INPUT BRAKE_RATE frame
-        self._raw: list[tuple[int, int, int, bytes]] = []
-        self._stop = threading.Event()
-        sock = open_raw(iface, ids, rcvbuf=8 << 20, timestamps=True)
-        sock.settimeout(0.05)
-        self._sock = sock
-        self._thread = threading.Thread(target=self._run, name="raw-recorder", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        anc = socket.CMSG_SPACE(TIMESPEC.size) + socket.CMSG_SPACE(4)
-        rate_id = RATE_ID | CAN_EFF_FLAG
-        append = self._raw.append
-        recvmsg = self._sock.recvmsg
-        while not self._stop.is_set():
-            try:
-                raw, ancdata, _, _ = recvmsg(CAN_FRAME.size, anc)
-            except TimeoutError:
-                continue
-            except OSError as err:
-                if err.errno == errno.ENETDOWN:
-                    self.netdown += 1
-                    continue
-                raise
-            seconds = nanoseconds = -1
-            for level, kind, payload in ancdata:
-                if kind == SO_TIMESTAMPNS and level == socket.SOL_SOCKET:
-                    seconds, nanoseconds = TIMESPEC.unpack_from(payload)
-                elif kind == SO_RXQ_OVFL and level == socket.SOL_SOCKET:
-                    self.drops = struct.unpack_from("=I", payload)[0]
-            can_id, dlc, data = CAN_FRAME.unpack(raw)
-            append((seconds, nanoseconds, can_id, data[:dlc]))
-            if can_id == rate_id and data[4] & 0x0F == INVALID_INPUT:
-                self.last_stale_s = seconds + nanoseconds * 1e-9
-
-    def stop(self) -> list[Frame]:
-        self._stop.set()
-        self._thread.join(10)
-        self._sock.close()
-        from rtrate.daemon.rawcan import kernel_stamp_s
-
-        frames = []
-        for seconds, nanoseconds, can_id, data in self._raw:
-            assert seconds >= 0, "a frame without SO_TIMESTAMPNS"
-            frames.append(Frame(kernel_stamp_s(seconds, nanoseconds), can_id & CAN_EFF_MASK,
-                                data))
-        return frames
+def _stale_keepalive_after(path: Path, after_s: float) -> bool:
+    """True once candump's record at ``path`` holds an INVALID_INPUT BRAKE_RATE frame stamped
+    after ``after_s`` (candump flushes its file in blocks: this may lag a little)."""
+    frames, _ = parse_candump(path)
+    return any(f.can_id == RATE_ID and f.t > after_s and rate_status(f.data) == INVALID_INPUT
+               for f in frames)
 
 
 def write_config(path: Path, iface: str) -> Path:
@@ -429,7 +365,6 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     out_dump = Candump(iface, OUTPUT_IDS, tmp_path / "live_out.log", tool=_tool("candump"))
     in_dump = Candump(iface, SENSOR_IDS, tmp_path / "live_in_candump.log",
                       tool=_tool("candump"))
-    recorder = RawRecorder(iface, (*SENSOR_IDS, RATE_ID))
     daemon: DaemonProcess | None = None
     try:
         daemon = DaemonProcess(config, cwd=tmp_path, timeout_s=START_TIMEOUT_S)
@@ -443,30 +378,19 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
             tx_after, play_s = can_tx_frames(), time.monotonic() - play_start
             end = time.time()
         # The daemon has handled the last input once its stale keep-alive is out.
-        wait_until(lambda: recorder.last_stale_s > end,
+        wait_until(lambda: _stale_keepalive_after(out_dump.path, end),
                    "the INVALID_INPUT keep-alive after the last sensor frame")
         time.sleep(0.1)
         rc = daemon.stop()
     finally:
         if daemon is not None:
             daemon.stop()
-        raw = recorder.stop()
         live, live_other = out_dump.stop()
-        dumped_in, in_other = in_dump.stop()
+        received, in_other = in_dump.stop()
     log = daemon.log()
     assert rc == 0, f"rtrate run exited {rc}:\n{log}"
-    assert not live_other and not in_other, (live_other, in_other)  # no DROPCOUNT, no errors
-    assert recorder.drops == 0, f"raw recorder: {recorder.drops} frames dropped by the kernel"
-
-    received = [f for f in raw if f.can_id in SENSOR_IDS]
-    raw_out = [f for f in raw if f.can_id == RATE_ID]
-    # The raw recorder and candump saw the same sensor frames, with the same microseconds
-    # (both cut the kernel's stamp as the daemon does).
-    assert [f.key for f in dumped_in] == [f.key for f in received]
-    offsets = [round((a.t - b.t) * 1e6) for a, b in zip(received, dumped_in, strict=True)]
-    assert set(offsets) == {0}, sorted(set(offsets))
-    # candump and the raw socket saw the same BRAKE_RATE frames
-    assert [f.key for f in raw_out] == [f.key for f in live if f.can_id == RATE_ID]
+    # no DROPCOUNT (a recorder lost frames), no errors
+    assert not live_other and not in_other, (live_other, in_other)
     assert len(received) == sensor_log.sensor_frames, "canplayer did not deliver every frame"
 
     # The daemon received exactly the sensor frames: the kernel filters kept the rest out
@@ -539,7 +463,6 @@ def test_link_down_and_up_during_a_run_is_survived(
                              if float(ln.split()[0][1:-1]) >= t0 + 0.6 * SLOWDOWN), encoding="ascii")
     config = write_config(tmp_path / "rtrate.yaml", iface)
     dump = Candump(iface, OUTPUT_IDS, tmp_path / "live_out.log", tool=_tool("candump"))
-    recorder = RawRecorder(iface, OUTPUT_IDS)
     daemon: DaemonProcess | None = None
     marks: dict[str, float] = {}
     try:
@@ -566,13 +489,11 @@ def test_link_down_and_up_during_a_run_is_survived(
         if daemon is not None:
             daemon.stop()
         subprocess.run([ip, "link", "set", "up", "dev", iface], check=False, timeout=30)
-        raw = recorder.stop()
         live, other = dump.stop()
     log = daemon.log()
     assert rc == 0, log
     assert not other, other
-    assert [f.key for f in raw] == [f.key for f in live]
-    assert recorder.netdown >= 1  # the raw socket saw the interface go down
+    assert "CAN bus fault" in log  # the daemon saw the interface go down
 
     rate = [f for f in live if f.can_id == RATE_ID]
     before = [f for f in live if f.t < marks["down_start"]]
