@@ -16,7 +16,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rtrate.daemon.rawcan import CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, RawCanSocket, kernel_stamp_s
+from rtrate.daemon.rawcan import (
+    CAN_EFF_FLAG,
+    CAN_ERR_FLAG,
+    CAN_RTR_FLAG,
+    RawCanSocket,
+    kernel_stamp_s,
+)
 from rtrate.values import CanFrame
 
 CAN_FRAME = struct.Struct("=IB3x8s")

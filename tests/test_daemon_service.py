@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import can
@@ -12,7 +13,6 @@ from rtrate.daemon.service import Service
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame, RateStatus
 from tests.synth import T0, stream
-from rtrate.logs.pycan import message_from_frame
 from tests.test_daemon_fakes import RATE_ID, FakeClock, Medium, make_config
 
 START = T0 - 0.5  # the daemon starts half a second before the sensors
@@ -266,7 +266,7 @@ def test_an_estimate_whose_inputs_are_stale_when_sent_is_counted_late_not_publis
         tmp_path: Path) -> None:
     # the loop is 8 ms behind (frames queue 8 ms after their stamp): every VALID frame would
     # go out with 8 ms old inputs, older than stale_timeout_s (5 ms)
-    config, clock, medium, tap, service = _scripted(tmp_path)
+    _config, clock, medium, tap, service = _scripted(tmp_path)
     frames = stream(0.05, fill, lambda t: 1.0)
     medium.deliver(frames, delay_s=0.008)
     service.start()
@@ -281,7 +281,7 @@ def test_an_estimate_whose_inputs_are_stale_when_sent_is_counted_late_not_publis
 
 
 def test_estimates_fresh_when_sent_are_all_published(tmp_path: Path) -> None:
-    config, clock, medium, tap, service = _scripted(tmp_path)
+    _config, clock, medium, _tap, service = _scripted(tmp_path)
     medium.deliver(stream(0.05, fill, lambda t: 1.0), delay_s=0.0015)
     service.start()
     run_until(service, clock, T0 + 0.06)
@@ -294,7 +294,7 @@ def test_a_backlog_is_shed_and_the_output_goes_on_invalid_not_initialising(tmp_p
     # the process stalls for 350 ms while valid pairs flow: afterwards the frames older than
     # shed_after_s are shed (counted, not processed) instead of worked through, the output
     # clock goes on (no restart into INITIALISING) and the fresh frames are served
-    config, clock, medium, tap, service = _scripted(tmp_path)
+    _config, clock, medium, _tap, service = _scripted(tmp_path)
     frames = stream(0.5, fill, lambda t: 1.0)
     medium.deliver(frames)
     service.start()
@@ -317,7 +317,7 @@ def test_keepalives_keep_their_period_idle_and_under_a_flood_of_error_frames(
         tmp_path: Path) -> None:
     # error frames pass every kernel filter: a flood of them (one every 0.2 ms) must not
     # stretch the INVALID_INPUT keep-alive period beyond 12 ms
-    config, clock, medium, tap, service = _scripted(tmp_path)
+    _config, clock, medium, _tap, service = _scripted(tmp_path)
     medium.deliver(stream(0.02, fill, lambda t: 1.0))
     flood = [CanFrame(round(T0 + 0.03 + k * 0.0002, 6), 0x004, bytes(8), True, "test",
                       is_error_frame=True) for k in range(500)]
@@ -326,6 +326,6 @@ def test_keepalives_keep_their_period_idle_and_under_a_flood_of_error_frames(
     run_until(service, clock, T0 + 0.2)
     sent = _sent_rate(service, medium, after=T0 + 0.025)  # stale from T0 + 0.025 on
     assert {s for _, s in sent} == {RateStatus.INVALID_INPUT} and len(sent) > 15
-    gaps = [b - a for (a, _), (b, _) in zip(sent, sent[1:], strict=False)]
+    gaps = [b - a for (a, _), (b, _) in itertools.pairwise(sent)]
     assert max(gaps) <= 0.012 + 1e-4  # the period, at most the hold-back (2 ms) late
     assert service.stats.error_frames == 500
