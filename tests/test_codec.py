@@ -396,11 +396,12 @@ def test_diag_pages_agree_with_cantools(db: Database) -> None:
             lost_frames=rng.randint(0, 10**4), bus_errors=rng.randint(0, 10**6),
             tx_dropped=rng.randint(0, 10**6), bus_reopens=rng.randint(0, 1000),
             pd_offset_pa=rng.uniform(-3200, 3225), heat_transfer_w_k=rng.uniform(0, 6.4),
-            temp_innovation_k=rng.uniform(-12.5, 12.5))
+            temp_innovation_k=rng.uniform(-12.5, 12.5), rx_overflow=rng.randint(0, 10**6),
+            rx_shed=rng.randint(0, 10**6), tx_late=rng.randint(0, 10**4))
         pages = encoder.encode(snap)
         decoded = [message.decode(p, decode_choices=False) for p in pages]
-        assert [d["DIAG_Page"] for d in decoded] == [0, 1, 2, 3]
-        assert [d["DIAG_Counter"] for d in decoded] == [(4 * cycle + k) % 16 for k in range(4)]
+        assert [d["DIAG_Page"] for d in decoded] == [0, 1, 2, 3, 4]
+        assert [d["DIAG_Counter"] for d in decoded] == [(5 * cycle + k) % 16 for k in range(5)]
         assert all(p[7] == e2e_crc(0xFF61, p) for p in pages)
         merged = {k: v for d in decoded for k, v in d.items()}
         assert merged["DIAG_Estimator"] == snap.estimator_kind
@@ -419,6 +420,9 @@ def test_diag_pages_agree_with_cantools(db: Database) -> None:
                                                             abs=0.00005 + 1e-9)
         assert merged["DIAG_TempInnovation"] == pytest.approx(snap.temp_innovation_k,
                                                               abs=0.05 + 1e-9)
+        assert merged["DIAG_RxOverflow"] == snap.rx_overflow % 64000
+        assert merged["DIAG_RxShed"] == snap.rx_shed % 64000
+        assert merged["DIAG_TxLate"] == snap.tx_late % 250
 
 
 def test_diag_saturation_markers_and_errors(db: Database) -> None:

@@ -113,14 +113,15 @@ def test_diag_pages_every_100_ms_decode_with_cantools() -> None:
     frames = stream(0.25, lambda t: 200.0, lambda t: 1.0)
     _, out = run(frames)
     diag = [f for f in out if f.arbitration_id == DIAG_ID]
-    assert [round(f.timestamp_s - T0, 4) for f in diag] == [0.1] * 4 + [0.2] * 4
+    assert [round(f.timestamp_s - T0, 4) for f in diag] == [0.1] * 5 + [0.2] * 5
     pages = [DIAG.decode(f.data, decode_choices=False) for f in diag]
-    assert [p["DIAG_Page"] for p in pages] == [0, 1, 2, 3] * 2
+    assert [p["DIAG_Page"] for p in pages] == [0, 1, 2, 3, 4] * 2
     assert pages[0]["DIAG_Estimator"] == 0
     assert pages[0]["DIAG_TimeConstant"] == pytest.approx(1e3 / (K * 200e3), abs=0.002)
     # frames accepted before t = 0.2 s: 200 PI + 200 PD (the one at 0.2 s itself comes after)
-    assert pages[5]["DIAG_RxSensorFrames"] == 400
-    assert pages[5]["DIAG_RxRejected"] == 0
+    assert pages[6]["DIAG_RxSensorFrames"] == 400
+    assert pages[6]["DIAG_RxRejected"] == 0
+    assert (pages[9]["DIAG_RxOverflow"], pages[9]["DIAG_RxShed"], pages[9]["DIAG_TxLate"]) == (0, 0, 0)
 
 
 def test_crc_errors_and_reserved_values_are_rejected_not_published() -> None:

@@ -1,9 +1,10 @@
-"""Diagnostics → RTRATE_DIAG payloads: four multiplexed pages per diag period (CAN-MATRIX.md).
+"""Diagnostics → RTRATE_DIAG payloads: five multiplexed pages per diag period (CAN-MATRIX.md).
 
     page 0  DIAG_Estimator, DIAG_Health, DIAG_Reynolds, DIAG_TimeConstant
     page 1  DIAG_RxSensorFrames, DIAG_RxRejected, DIAG_LostFrames        (running totals)
     page 2  DIAG_BusErrors, DIAG_TxDropped, DIAG_BusReopens              (running totals)
     page 3  DIAG_PdOffset, DIAG_HeatTransfer, DIAG_TempInnovation
+    page 4  DIAG_RxOverflow, DIAG_RxShed, DIAG_TxLate                    (running totals)
 
 With E2E enabled each page frame gets the next alive counter and the CRC of its data ID
 and bytes 0..6 in byte 7 (rtrate.matrix.signals.E2EStamp); with E2E disabled both are 0.
@@ -35,6 +36,9 @@ class DiagSnapshot(NamedTuple):
     pd_offset_pa: float
     heat_transfer_w_k: float
     temp_innovation_k: float
+    rx_overflow: int = 0  # the live daemon's kernel receive-queue drops
+    rx_shed: int = 0  # sensor frames it read too late and skipped
+    tx_late: int = 0  # frames it did not send because they were too old
 
 
 _CODE = "code"  # small integer that must fit (estimator kind, health bits)
@@ -55,6 +59,9 @@ _DIAG_PAGES: tuple[tuple[int, tuple[tuple[str, str, str | UnitKind], ...]], ...]
     (3, (("pd_offset_pa", "DIAG_PdOffset", UnitKind.PRESSURE),
          ("heat_transfer_w_k", "DIAG_HeatTransfer", UnitKind.HEAT_TRANSFER),
          ("temp_innovation_k", "DIAG_TempInnovation", UnitKind.TEMPERATURE_DIFFERENCE))),
+    (4, (("rx_overflow", "DIAG_RxOverflow", _COUNTER),
+         ("rx_shed", "DIAG_RxShed", _COUNTER),
+         ("tx_late", "DIAG_TxLate", _COUNTER))),
 )
 
 
@@ -64,7 +71,7 @@ _DiagField = tuple[int, str | UnitKind, ScaledSignal | None, SignalLayout, int |
 
 
 class DiagEncoder:
-    """Encodes a :class:`DiagSnapshot` as the four multiplexed RTRATE_DIAG pages, in page order.
+    """Encodes a :class:`DiagSnapshot` as the five multiplexed RTRATE_DIAG pages, in page order.
 
     Counters wrap modulo the DBC maximum + 1 (64000 or 250), so they never take a J1939
     reserved value; physical values are saturated into the DBC range, and a non-finite one
@@ -98,7 +105,7 @@ class DiagEncoder:
         self.layout = layout
 
     def encode(self, snapshot: DiagSnapshot) -> list[bytes]:
-        """The four page payloads for ``snapshot`` (advances the alive counter four times)."""
+        """The five page payloads for ``snapshot`` (advances the alive counter five times)."""
         words = [self._page_word(base, fields, snapshot) for base, fields in self._pages]
         return [self._e2e.stamp(word) for word in words]
 

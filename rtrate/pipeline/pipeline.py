@@ -367,6 +367,9 @@ class Pipeline:
             pd_offset_pa=estimate.pd_offset_pa if estimate else 0.0,
             heat_transfer_w_k=estimate.heat_transfer_w_k if estimate else 0.0,
             temp_innovation_k=estimate.temp_innovation_k if estimate else 0.0,
+            rx_overflow=counters.rx_overflow,
+            rx_shed=counters.rx_shed,
+            tx_late=counters.tx_late,
         )
         head, tail = (t_s, self._diag_id), (self._diag_ext, self._channel, False, False, False)
         return [_new_tuple(CanFrame, head + (payload,) + tail)
