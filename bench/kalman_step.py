@@ -39,21 +39,40 @@ from rtrate.estimators.kalman.estimator import KalmanEstimator
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.sim.scenarios import load_scenario
 from rtrate.sim.simulation import SimResult, simulate
-from rtrate.values import Measurement
+from rtrate.values import Estimate, Measurement
 
 CORES = ("lean", "filterpy-ekf", "filterpy-ukf")
 
 
+class _Recorder:
+    """A Kalman estimator that keeps every measurement the pipeline gives it."""
+
+    name = "kalman"
+
+    def __init__(self, config: Config) -> None:
+        self.inner = KalmanEstimator(config)
+        self.seen: list[Measurement] = []
+
+    def update(self, measurement: Measurement) -> Estimate:
+        self.seen.append(measurement)
+        return self.inner.update(measurement)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+
 def measurements(config: Config, result: SimResult) -> list[Measurement]:
-    """The paired measurements the pipeline hands to its estimator."""
-    pipeline = Pipeline(config)
-    out: list[Measurement] = []
+    """The paired measurements the pipeline hands to its estimator, one per paired PD sample.
+
+    (``Pipeline.last_measurement`` builds a new Measurement at each call, so collecting it
+    after every frame would repeat a pair at each PI frame: a zero Δt, which resets the
+    filter, and half the "steps" timed were resets.)
+    """
+    recorder = _Recorder(config)
+    pipeline = Pipeline(config, recorder)
     for frame in result.frames:
         pipeline.process(frame)
-        m = pipeline.last_measurement
-        if m is not None and (not out or out[-1] is not m):
-            out.append(m)
-    return out
+    return recorder.seen
 
 
 def per_update_us(config: Config, ms: list[Measurement], core: str, repeat: int) -> float:
