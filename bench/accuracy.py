@@ -153,7 +153,7 @@ class TrueTemperatureReference:
         g = model.mass_flow(p_i, u)
         rate_i = g * model.r_gas * theta / model.volume_m3 + p_i / theta * dtheta
         lin = model.linearise(p_i, theta, 1.12, model.theta_a_k, u)
-        beta, f_p, f_theta = lin[9], lin[1], lin[2]
+        beta, f_p, f_theta = lin.fp_u, lin.fp_p, lin.fp_theta
         if last is None or m.timestamp_s <= last[0]:
             self._last = (m.timestamp_s, u, rate_i)
             rate = self.smoother.update(0.0, rate_i, self._var_pd * beta * beta)

@@ -45,11 +45,12 @@ def test_linearise_matches_finite_differences(mode: str, u: float) -> None:
         d = model.derivatives(x[0], x[1], x[2], x[3], x[4], uu)
         return d[0], d[1]
 
-    assert lin[0] == pytest.approx(f(x0, u)[0], rel=1e-12)
-    assert lin[11] == pytest.approx(f(x0, u)[1], rel=1e-12)
+    assert lin.rate_pa_s == pytest.approx(f(x0, u)[0], rel=1e-12)
+    assert lin.dtheta_k_s == pytest.approx(f(x0, u)[1], rel=1e-12)
     steps = {0: 1.0, 1: 1e-3, 2: 1e-6, 4: 1e-3}
-    # (∂f_p/∂x_j, ∂f_θ/∂x_j) at positions of the tuple
-    where = {0: (1, 5), 1: (2, 6), 2: (3, 7), 4: (4, 8)}
+    # (∂f_p/∂x_j, ∂f_θ/∂x_j)
+    where = {0: ("fp_p", "ft_p"), 1: ("fp_theta", "ft_theta"), 2: ("fp_ln_h", "ft_ln_h"),
+             4: ("fp_theta_b", "ft_theta_b")}
     for j, h in steps.items():
         xp = list(x0)
         xm = list(x0)
@@ -57,29 +58,105 @@ def test_linearise_matches_finite_differences(mode: str, u: float) -> None:
         xm[j] -= h
         for row in (0, 1):
             numeric = (f(tuple(xp), u)[row] - f(tuple(xm), u)[row]) / (2 * h)
-            analytic = lin[where[j][row]]
+            analytic = getattr(lin, where[j][row])
             assert analytic == pytest.approx(numeric, rel=2e-4, abs=1e-6 * (1 + abs(numeric))), (j, row)
     du = 1e-3
-    for row, pos in ((0, 9), (1, 10)):
+    for row, name in ((0, "fp_u"), (1, "ft_u")):
         numeric = (f(x0, u + du)[row] - f(x0, u - du)[row]) / (2 * du)
-        assert lin[pos] == pytest.approx(numeric, rel=2e-4)
+        assert getattr(lin, name) == pytest.approx(numeric, rel=2e-4)
+
+
+# (u_a, Δu, δ transient) over 1 ms steps: held flow, filling, venting, a fast ramp
+_STEPS = [(400.0, 10.0, 2.0), (-600.0, -50.0, -20.0), (2000.0, 300.0, 0.0), (900.0, 150.0, 120.0)]
+
+
+def _driven(core: ContainerEKF) -> ContainerEKF:
+    core.chamber_drive, core.chamber_drive_gain = 3.0, -0.5
+    return core
+
+
+@pytest.mark.parametrize("mode", ["ntu", "ambient"])
+@pytest.mark.parametrize(("ua", "du", "transient"), _STEPS)
+def test_lean_mean_agrees_with_an_independent_rk4_integration(
+    mode: str, ua: float, du: float, transient: float
+) -> None:
+    """x⁻ of the closed-form step against filterpy's predict with an RK4 mean (reference.py).
+
+    The lean step is second order, the RK4 reference fourth: over 1 ms they agree to about
+    1e-4 of the increment of p_i and θ; a dropped or mis-signed term of the step (the
+    Δt²/2 A f term, the a01 ∫(θ − θ₀) coupling, b1 Δu) moves p_i or θ by 1e-3 to 1e-2.
+    """
+    model = _model(mode)
+    lean, ref = _driven(_core(model)), _driven(_core(model, FilterpyEKFCore))
+    x0 = lean.x_array()
+    lean.predict(0.001, ua, ua + du, transient)
+    ref.predict(0.001, ua, ua + du, transient)
+    d_lean, d_ref = lean.x_array() - x0, ref.x_array() - x0
+    assert d_lean[2] == d_ref[2] == 0.0  # ln h: a random walk
+    for i, rel in ((0, 3e-4), (1, 3e-4), (3, 5e-3), (4, 1e-6)):
+        assert d_lean[i] == pytest.approx(d_ref[i], rel=rel), i
+    # the covariance: the same F and Q, filterpy's F P Fᵀ + Q against the sparse products
+    np.testing.assert_allclose(lean.p_array(), ref.p_array(), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["ntu", "ambient"])
+def test_transient_correction_matches_integrating_the_exponential_input(mode: str) -> None:
+    """b D of the lean step against RK4 with u(t) the container's exponential response."""
+    model = _model(mode)
+    shifts = []
+    for cls in (ContainerEKF, FilterpyEKFCore):
+        plain, bent = _driven(_core(model, cls)), _driven(_core(model, cls))
+        plain.predict(0.001, 300.0, 700.0, 0.0)
+        bent.predict(0.001, 300.0, 700.0, 400.0)
+        shifts.append(bent.x_array() - plain.x_array())
+    lean, ref = shifts
+    assert abs(ref[0]) > 5.0  # Pa: a correction the test can see
+    assert lean[0] == pytest.approx(ref[0], rel=0.02)
+    assert lean[1] == pytest.approx(ref[1], rel=0.05)
 
 
 def test_lean_step_equals_filterpy_extended_kalman_filter() -> None:
+    """From the same x and P each step: x⁻ close to the RK4 reference, P⁻ and the update
+    (filterpy's own Joseph form) equal to rounding."""
     model = _model()
     lean = _core(model)
     ref = _core(model, FilterpyEKFCore)
     for k in range(20):
         u0, u1 = 400.0 + 10 * k, 410.0 + 10 * k
+        ref.set(lean.x, lean.P)
+        x0 = lean.x_array()
         lean.predict(0.001, u0, u1, 2.0)
         ref.predict(0.001, u0, u1, 2.0)
-        np.testing.assert_allclose(lean.x_array(), ref.x_array(), rtol=1e-12)
+        np.testing.assert_allclose(lean.x_array() - x0, ref.x_array() - x0, rtol=3e-4, atol=1e-9)
         np.testing.assert_allclose(lean.p_array(), ref.p_array(), rtol=1e-9, atol=1e-12)
+        ref.set(lean.x, lean.P)
         s = lean.P[0][0] + 1700.0
         lean.update_scalar(0, 25.0, 1700.0, s)
         ref.update_scalar(0, 25.0, 1700.0, s)
         np.testing.assert_allclose(lean.x_array(), ref.x_array(), rtol=1e-12)
         np.testing.assert_allclose(lean.p_array(), ref.p_array(), rtol=1e-9, atol=1e-12)
+
+
+def test_without_a_sensor_the_lag_state_is_left_out_exactly() -> None:
+    """sensor=False drops θ_s from P; the other states come out bit for bit the same."""
+    model = _model()
+    full = _core(model)
+    lean = ContainerEKF(model, q_theta=1.0, q_h=0.05, q_b=500.0, var_u=4.0, flow_error=0.002, sensor=False)
+    lean.set(full.x, full.P)
+    full.set(full.x, lean.P)  # the same start: θ_s uncorrelated
+    rng = np.random.default_rng(7)
+    keep = [0, 1, 2, 4]
+    for k in range(200):
+        u0, u1 = 300.0 * math.sin(k / 30), 300.0 * math.sin((k + 1) / 30)
+        for core in (full, lean):
+            core.predict(0.001, u0, u1, 1.0)
+        nu = float(rng.normal(0, 40))
+        for core in (full, lean):
+            core.update_scalar(0, nu, 1700.0, core.P[0][0] + 1700.0, (2,) if k % 2 else ())
+        np.testing.assert_array_equal(lean.x_array()[keep], full.x_array()[keep])
+        np.testing.assert_array_equal(lean.p_array()[np.ix_(keep, keep)], full.p_array()[np.ix_(keep, keep)])
+    p = lean.p_array()
+    assert not p[3, keep].any() and not p[keep, 3].any()
 
 
 def test_filterpy_joseph_update_is_the_one_used() -> None:

@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from rtrate.estimators.kalman.model import ContainerModel
+from rtrate.estimators.kalman.model import I_SENSOR, ContainerModel
 
 _MAX_SUBSTEP_S = 0.00125
 _NOMINAL_DT_S = 0.001
@@ -54,15 +54,18 @@ class ContainerEKF:
         "q_h",
         "q_theta",
         "rate_prior",
+        "sensor",
         "var_u",
         "x",
     )
 
     def __init__(
         self, model: ContainerModel, *, q_theta: float, q_h: float, q_b: float, var_u: float,
-        flow_error: float, integration_error: float = 0.2,
+        flow_error: float, integration_error: float = 0.2, sensor: bool = True,
     ) -> None:
+        """``sensor``: a TI_SENSOR is configured (else θ_s is kept out of P, see _substep)."""
         self.model = model
+        self.sensor = sensor
         self.q_theta = q_theta  # K²/s
         self.q_h = q_h  # (ln h)²/s
         self.q_b = q_b  # K²/s, chamber gas temperature
@@ -87,9 +90,14 @@ class ContainerEKF:
         return np.array(self.P)
 
     def set(self, x: list[float] | np.ndarray, p: list[list[float]] | np.ndarray) -> None:
-        """Set x (5,) and P (5, 5)."""
+        """Set x (5,) and P (5, 5) (without a TI_SENSOR, θ_s's correlations are dropped)."""
         self.x = [float(v) for v in x]
         self.P = [[float(p[i][j]) for j in range(N)] for i in range(N)]
+        if not self.sensor:
+            P = self.P
+            for j in range(N):
+                if j != I_SENSOR:
+                    P[I_SENSOR][j] = P[j][I_SENSOR] = 0.0
 
     # -- predict ------------------------------------------------------------------------
     def predict(self, dt: float, u0: float, u1: float, du_transient: float = 0.0) -> None:
@@ -115,7 +123,8 @@ class ContainerEKF:
         p, th, h, ths, thb = self.x
         # one linearisation at (x, u_m): f, A = ∂f/∂x, b = ∂f/∂u
         um = 0.5 * (ua + ub)
-        fp, a00, a01, a02, a04, a10, a11, a12, a14, b0, b1, ft = model.linearise(p, th, h, thb, um)[:12]
+        fp, a00, a01, a02, a04, a10, a11, a12, a14, b0, b1, ft, _ = model.linearise(p, th, h, thb, um)
+        du = ub - ua
         fs = (th - ths) / model.sensor_lag_s
         # dθ_b/dt = (θ_a − θ_b)/τ_b + chamber drive (charging/discharging, set by the caller)
         gb = self.chamber_drive_gain - 1.0 / model.chamber_lag_s  # ∂(dθ_b/dt)/∂θ_b
@@ -126,29 +135,26 @@ class ContainerEKF:
         #   θ⁻ = θ + Δt φ1 (f_θ − b1 Δu/2) + Δt² φ2 c1,   c1 = a10 f_p + a14 f_b + b1 Δu/Δt
         #   p⁻ = p + Δt f_p + Δt²/2 (a00 f_p + a04 f_b) + a01 ∫(θ − θ₀) dt
         #   ∫(θ − θ₀) dt = Δt² φ2 (f_θ − b1 Δu/2) + Δt³ φ3 c1
-        du = ub - ua
         phi1, phi2, phi3 = _phis(dt * a11)
         gt = ft - 0.5 * b1 * du
         c1 = a10 * fp + a14 * fb + b1 * du / dt
         dt2 = dt * dt
         dth = dt * phi1 * gt + dt2 * phi2 * c1
-        x = [
-            p + dt * fp + 0.5 * dt2 * (a00 * fp + a04 * fb) + a01 * (dt2 * phi2 * gt + dt2 * dt * phi3 * c1),
-            th + dth,
-            h,
-            ths + dt * fs + 0.5 * dt2 * (gt - fs) / model.sensor_lag_s,
-            thb + dt * fb + 0.5 * dt2 * gb * fb,
-        ]
+        x0 = p + dt * fp + 0.5 * dt2 * (a00 * fp + a04 * fb) + a01 * (dt2 * phi2 * gt + dt2 * dt * phi3 * c1)
+        x1 = th + dth
+        x4 = thb + dt * fb + 0.5 * dt2 * gb * fb
         if du_transient != 0.0:
             z = b0 * dt
             # c(z) = 1/(1 − e^(−z)) − 1/z − 1/2  (→ z/12 for small z)
             cz = z / 12.0 if z < 1e-3 else 1.0 / -math.expm1(-z) - 1.0 / z - 0.5
             d = du_transient * dt * cz
-            x[0] += b0 * d
-            x[1] += b1 * phi1 * d
-        self.rate_prior = fp + a00 * (x[0] - p) + a01 * (x[1] - th) + a04 * (x[4] - thb) + 0.5 * b0 * du
-        self.x = x
-        # F: the same exponential treatment of the θ mode
+            x0 += b0 * d
+            x1 += b1 * phi1 * d
+        self.rate_prior = fp + a00 * (x0 - p) + a01 * (x1 - th) + a04 * (x4 - thb) + 0.5 * b0 * du
+        self.x = [x0, x1, h, ths + dt * fs + 0.5 * dt2 * (gt - fs) / model.sensor_lag_s, x4]
+        # F: the same exponential treatment of the θ mode; only its non-zero entries
+        # (column 3 is e₃ times f33, row 2 is e₂: F P Fᵀ in 5×5 would be 250 products, this
+        # is 60 with the TI_SENSOR lag state and 40 without)
         e11 = dt * phi1
         e01 = a01 * dt2 * phi2
         f10 = e11 * a10
@@ -160,8 +166,6 @@ class ContainerEKF:
         f02 = dt * a02 + e01 * a12
         f04 = dt * a04 + e01 * a14
         b1 *= phi1  # the input noise reaches θ through the same relaxation
-        f31 = dt / model.sensor_lag_s
-        f33 = 1.0 - f31
         f44 = 1.0 + dt * gb
         P = self.P
         p00, p01, p02, p03, p04 = P[0]
@@ -173,34 +177,43 @@ class ContainerEKF:
         m00 = f00 * p00 + f01 * p01 + f02 * p02 + f04 * p04
         m01 = f00 * p01 + f01 * p11 + f02 * p12 + f04 * p14
         m02 = f00 * p02 + f01 * p12 + f02 * p22 + f04 * p24
-        m03 = f00 * p03 + f01 * p13 + f02 * p23 + f04 * p34
         m04 = f00 * p04 + f01 * p14 + f02 * p24 + f04 * p44
         m10 = f10 * p00 + f11 * p01 + f12 * p02 + f14 * p04
         m11 = f10 * p01 + f11 * p11 + f12 * p12 + f14 * p14
         m12 = f10 * p02 + f11 * p12 + f12 * p22 + f14 * p24
-        m13 = f10 * p03 + f11 * p13 + f12 * p23 + f14 * p34
         m14 = f10 * p04 + f11 * p14 + f12 * p24 + f14 * p44
-        m31 = f31 * p11 + f33 * p13
-        m33 = f31 * p13 + f33 * p33
-        m34 = f31 * p14 + f33 * p34
         # Q: input noise Δt² σ_u² b bᵀ, flow-law and integration errors on p_i, random walks
         su = dt * dt * self.var_u
         qf = dt * self.flow_error * b0 * um
-        qi = dt * self.integration_error * b0 * (ub - ua)
+        qi = dt * self.integration_error * b0 * du
         # P⁻ = M Fᵀ + Q
         n00 = f00 * m00 + f01 * m01 + f02 * m02 + f04 * m04 + su * b0 * b0 + qf * qf + qi * qi
         n01 = f10 * m00 + f11 * m01 + f12 * m02 + f14 * m04 + su * b0 * b1
-        n03 = f31 * m01 + f33 * m03
         n04 = f44 * m04
         n11 = f10 * m10 + f11 * m11 + f12 * m12 + f14 * m14 + su * b1 * b1 + dt * self.q_theta
-        n13 = f31 * m11 + f33 * m13
         n14 = f44 * m14
         n22 = p22 + dt * self.q_h
-        n23 = f31 * p12 + f33 * p23
         n24 = f44 * p24
-        n33 = f31 * m31 + f33 * m33
-        n34 = f44 * m34
         n44 = f44 * f44 * p44 + dt * self.q_b
+        if self.sensor:
+            # the θ_s row: F₃· = (0, f31, 0, f33, 0)
+            f31 = dt / model.sensor_lag_s
+            f33 = 1.0 - f31
+            m03 = f00 * p03 + f01 * p13 + f02 * p23 + f04 * p34
+            m13 = f10 * p03 + f11 * p13 + f12 * p23 + f14 * p34
+            m31 = f31 * p11 + f33 * p13
+            m33 = f31 * p13 + f33 * p33
+            m34 = f31 * p14 + f33 * p34
+            n03 = f31 * m01 + f33 * m03
+            n13 = f31 * m11 + f33 * m13
+            n23 = f31 * p12 + f33 * p23
+            n33 = f31 * m31 + f33 * m33
+            n34 = f44 * m34
+        else:
+            # without a TI_SENSOR nothing observes θ_s and it feeds no other state: its
+            # row and column of P stay zero (P₃₃ at its start value), x[3] follows θ
+            n03 = n13 = n23 = n34 = 0.0
+            n33 = p33
         self.P = [
             [n00, n01, m02, n03, n04],
             [n01, n11, m12, n13, n14],
@@ -235,18 +248,22 @@ class ContainerEKF:
         n00 = p0[0] - 2.0 * k0 * r0 + c0 * k0
         n01 = p0[1] - k0 * r1 - k1 * r0 + c0 * k1
         n02 = p0[2] - k0 * r2 - k2 * r0 + c0 * k2
-        n03 = p0[3] - k0 * r3 - k3 * r0 + c0 * k3
         n04 = p0[4] - k0 * r4 - k4 * r0 + c0 * k4
         n11 = p1[1] - 2.0 * k1 * r1 + c1 * k1
         n12 = p1[2] - k1 * r2 - k2 * r1 + c1 * k2
-        n13 = p1[3] - k1 * r3 - k3 * r1 + c1 * k3
         n14 = p1[4] - k1 * r4 - k4 * r1 + c1 * k4
         n22 = p2[2] - 2.0 * k2 * r2 + c2 * k2
-        n23 = p2[3] - k2 * r3 - k3 * r2 + c2 * k3
         n24 = p2[4] - k2 * r4 - k4 * r2 + c2 * k4
-        n33 = p3[3] - 2.0 * k3 * r3 + c3 * k3
-        n34 = p3[4] - k3 * r4 - k4 * r3 + c3 * k4
         n44 = p4[4] - 2.0 * k4 * r4 + c4 * k4
+        if self.sensor:
+            n03 = p0[3] - k0 * r3 - k3 * r0 + c0 * k3
+            n13 = p1[3] - k1 * r3 - k3 * r1 + c1 * k3
+            n23 = p2[3] - k2 * r3 - k3 * r2 + c2 * k3
+            n33 = p3[3] - 2.0 * k3 * r3 + c3 * k3
+            n34 = p3[4] - k3 * r4 - k4 * r3 + c3 * k4
+        else:  # θ_s's row is zero (i ≠ 3: k3 = r3 = 0), and so it stays
+            n03 = n13 = n23 = n34 = 0.0
+            n33 = p3[3]
         self.P = [
             [n00, n01, n02, n03, n04],
             [n01, n11, n12, n13, n14],

@@ -107,6 +107,7 @@ class KalmanEstimator:
 
             core_class = CORES[core]
         self._chamber_model = kc.tube_gas_temperature == "ntu"
+        self._sensor = config.can.theta_i is not None  # TI_SENSOR configured
         self.ekf = core_class(
             self.model,
             q_theta=kc.theta_process_noise_k2_s,
@@ -114,6 +115,7 @@ class KalmanEstimator:
             q_b=kc.chamber_temperature_process_noise_k2_s if self._chamber_model else 0.0,
             var_u=kc.pd_noise_pa**2,
             flow_error=kc.flow_model_error,
+            sensor=self._sensor,
         )
         self._dpb_output = (config.estimator.rate_output or "dpb_dt") == "dpb_dt"
         self._health = HealthRules(config)
@@ -224,10 +226,10 @@ class KalmanEstimator:
         self._u = u
         self._t_pi_last = m.p_i_timestamp_s if m.p_i_timestamp_s is not None else math.nan
         lin = self.model.linearise(m.p_i_pa, theta0, self._ln_h_cal, theta_b0, u)
-        self._g = lin[12]
-        self._history.restart(m.timestamp_s, lin[0])
-        var_rate = self._var_pd * lin[9] ** 2
-        return self._estimate(m, u, self.smoother.update(0.0, lin[0], var_rate))
+        self._g = lin.mass_flow_kg_s
+        self._history.restart(m.timestamp_s, lin.rate_pa_s)
+        var_rate = self._var_pd * lin.fp_u**2
+        return self._estimate(m, u, self.smoother.update(0.0, lin.rate_pa_s, var_rate))
 
     def _reset_internal(self) -> None:
         self.resets += 1
@@ -264,7 +266,7 @@ class KalmanEstimator:
         elif u <= 0.0:
             frozen = (I_CHAMBER,)
         self._update_p_i(m, frozen)
-        if m.theta_sensor_k is not None:
+        if m.theta_sensor_k is not None and self._sensor:
             self._update_theta_sensor(t, m.theta_sensor_k, frozen)
         if not self._condition():
             return self._start(m, u)  # diverged: restart from this sample
@@ -272,9 +274,9 @@ class KalmanEstimator:
         theta = x[I_THETA]
         # dp_i/dt, its partial derivatives and dθ/dt at the posterior
         lin = self.model.linearise(x[I_P], theta, x[I_H], x[I_CHAMBER], u)
-        rate_i, f_p, f_theta, beta, dtheta = lin[0], lin[1], lin[2], lin[9], lin[11]
-        self._g = lin[12]
-        self._sigma_rate = ekf.rate_sigma(f_p, f_theta, lin[3], lin[4])
+        rate_i, f_p, f_theta, beta, dtheta = lin.rate_pa_s, lin.fp_p, lin.fp_theta, lin.fp_u, lin.dtheta_k_s
+        self._g = lin.mass_flow_kg_s
+        self._sigma_rate = ekf.rate_sigma(f_p, f_theta, lin.fp_ln_h, lin.fp_theta_b)
         self._history.push(t, rate_i)
         # φ = dr_b/dt − (∂f/∂p_i) r_i − (∂f/∂θ) dθ/dt;  r_b = r_i + du/dt|_k
         phi = self.smoother.slope - f_p * rate_i - f_theta * dtheta

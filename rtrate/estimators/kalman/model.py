@@ -38,6 +38,7 @@ Container (eqs. 28, 31–34, outflow generalised)::
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -46,6 +47,30 @@ from rtrate.physics import Gas, Tube, viscosity_pa_s
 N_STATE = 5
 I_P, I_THETA, I_H, I_SENSOR, I_CHAMBER = 0, 1, 2, 3, 4
 _N_LARGE = 50.0  # above this NTU the tube gas is at the wall temperature
+
+
+class Linearisation(NamedTuple):
+    """f and its partial derivatives at one (x, u) (SI units; f_p = dp_i/dt, f_θ = dθ/dt).
+
+    The order is the one the EKF step unpacks positionally; ∂/∂θ_s is zero throughout.
+    """
+
+    rate_pa_s: float  # f_p = dp_i/dt
+    fp_p: float  # ∂f_p/∂p_i, 1/s
+    fp_theta: float  # ∂f_p/∂θ, Pa/(s·K)
+    fp_ln_h: float  # ∂f_p/∂ln h, Pa/s
+    fp_theta_b: float  # ∂f_p/∂θ_b, Pa/(s·K)
+    ft_p: float  # ∂f_θ/∂p_i, K/(s·Pa)
+    ft_theta: float  # ∂f_θ/∂θ, 1/s
+    ft_ln_h: float  # ∂f_θ/∂ln h, K/s
+    ft_theta_b: float  # ∂f_θ/∂θ_b, 1/s
+    fp_u: float  # β = ∂f_p/∂u, 1/s (the container's inverse time constant)
+    ft_u: float  # ∂f_θ/∂u, K/(s·Pa)
+    dtheta_k_s: float  # f_θ = dθ/dt
+    mass_flow_kg_s: float  # G
+
+
+_new_linearisation = tuple.__new__  # Linearisation(...) by keywords costs about 0.4 µs more
 
 
 class ContainerModel:
@@ -195,12 +220,8 @@ class ContainerModel:
         g, theta_in = self.flow(p, u, theta, theta_b)
         return self.a * (self.cp * theta_in * g + math.exp(ln_h) * (self.theta_a_k - theta))
 
-    def linearise(self, p: float, theta: float, ln_h: float, theta_b: float, u: float) -> tuple[float, ...]:
-        """Rates and partial derivatives at (x, u), as a flat tuple of floats:
-
-        (dp_i/dt, ∂f_p/∂p, ∂f_p/∂θ, ∂f_p/∂ln h, ∂f_p/∂θ_b,
-         ∂f_θ/∂p, ∂f_θ/∂θ, ∂f_θ/∂ln h, ∂f_θ/∂θ_b, ∂f_p/∂u, ∂f_θ/∂u, dθ/dt, G)
-        """
+    def linearise(self, p: float, theta: float, ln_h: float, theta_b: float, u: float) -> Linearisation:
+        """Rates and partial derivatives at (x, u) (see :class:`Linearisation`)."""
         h = math.exp(ln_h)
         c = self.c_flow
         if self.compressible:
@@ -242,7 +263,7 @@ class ContainerModel:
         inv_p = 1.0 / p
         at_p = a * theta * inv_p
         # ∂/∂ln h = h ∂/∂h
-        return (
+        return _new_linearisation(Linearisation, (
             a * (hh + h * dtheta_a),
             a * h_p,
             a * (h_th - h),
@@ -256,14 +277,17 @@ class ContainerModel:
             at_p * b_u,
             at_p * b,
             g,
-        )
+        ))
 
     def jacobians(
         self, p: float, theta: float, ln_h: float, theta_b: float, u: float,
         a_out: np.ndarray, b_out: np.ndarray,
     ) -> None:
         """Fill A = ∂f/∂x (5×5) and b = ∂f/∂u (5,) in place (numpy form of :meth:`linearise`)."""
-        _, f00, f01, f02, f04, f10, f11, f12, f14, b0, b1, _, _ = self.linearise(p, theta, ln_h, theta_b, u)
+        lin = self.linearise(p, theta, ln_h, theta_b, u)
+        f00, f01, f02, f04 = lin.fp_p, lin.fp_theta, lin.fp_ln_h, lin.fp_theta_b
+        f10, f11, f12, f14 = lin.ft_p, lin.ft_theta, lin.ft_ln_h, lin.ft_theta_b
+        b0, b1 = lin.fp_u, lin.ft_u
         a_out[:] = 0.0
         a_out[0, :] = (f00, f01, f02, 0.0, f04)
         a_out[1, :] = (f10, f11, f12, 0.0, f14)

@@ -5,10 +5,15 @@ update_scalar), used by tests/test_kalman_core.py to check the plain-float step 
 filterpy and by bench/kalman_step.py to compare cost and accuracy:
 ``KalmanEstimator(config, core="filterpy-ekf" | "filterpy-ukf")``. Not for the hot path.
 
-EKF: the model's Jacobian gives F = I + Δt A; filterpy's ``predict()`` propagates
-P = F P Fᵀ + Q (its ``predict_x`` is replaced by the model's mean propagation) and
-``update()`` is its Joseph-form update with H = e_i. filterpy has no consider parameters,
-so an update with frozen states is done here with the same Joseph formula.
+EKF: the model's Jacobian at (x, u_m) gives F = I + Δt A (the θ mode exact, as the lean
+core); filterpy's ``predict()`` propagates P = F P Fᵀ + Q, and its ``predict_x`` is this
+module's own integration of the mean: classical RK4 on the model's derivatives
+(``ContainerModel.derivatives``, not the lean core's closed-form step) with the input
+u(t) = u_a + (u_b − u_a − δ) t/Δt + δ (1 − e^(−βt))/(1 − e^(−βΔt)) over the step (δ: the
+transient part of Δu, β = ∂f_p/∂u), so that the lean step's mean is checked against an
+independent integration. ``update()`` is filterpy's Joseph-form update with H = e_i;
+filterpy has no consider parameters, so an update with frozen states is done here with
+the same Joseph formula.
 
 UKF: Van der Merwe's scaled sigma points (α = 0.5, β = 2, κ = 0) through the nonlinear
 step (explicit midpoint rule on the model's derivatives), the same Q; the measurement is
@@ -19,6 +24,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from typing import Any
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
@@ -28,6 +34,7 @@ from rtrate.estimators.kalman.model import N_STATE, ContainerModel
 
 _MAX_SUBSTEP_S = 0.00125
 _NOMINAL_DT_S = 0.001
+_RK4_STEPS = 4  # per prediction step of at most 1.25 ms (θ relaxes over tens of ms)
 
 
 def transition(core: ContainerEKF, dt: float, ua: float, ub: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -57,7 +64,44 @@ def transition(core: ContainerEKF, dt: float, ua: float, ub: float) -> tuple[np.
     qf = dt * core.flow_error * b[0] * um
     qi = dt * core.integration_error * b[0] * (ub - ua)
     q[0, 0] += qf * qf + qi * qi
+    if not core.sensor:  # the lean core keeps θ_s out of P without a TI_SENSOR
+        f[3, :] = 0.0
+        f[3, 3] = 1.0
     return f, q, b
+
+
+def integrate_mean(core: ContainerEKF, dt: float, ua: float, ub: float, du_transient: float) -> np.ndarray:
+    """x⁻: dx/dt = f(x, u(t)) over Δt by classical RK4, u(t) as in the module docstring.
+
+    dθ_b/dt carries the chamber drive linearised at the start, drive + gain (θ_b − θ_b0),
+    as the lean core's; d ln h/dt = 0.
+    """
+    model = core.model
+    x0 = np.array(core.x)
+    thb0 = x0[4]
+    drive, gain = core.chamber_drive, core.chamber_drive_gain
+    beta = model.linearise(x0[0], x0[1], x0[2], thb0, 0.5 * (ua + ub)).fp_u
+    z = beta * dt
+    ramp = (ub - ua - du_transient) / dt
+
+    def u_at(t: float) -> float:
+        shape = t / dt if abs(z) < 1e-12 else math.expm1(-beta * t) / math.expm1(-z)
+        return ua + ramp * t + du_transient * shape
+
+    def f(x: np.ndarray, t: float) -> np.ndarray:
+        dp, dth, dths, dthb = model.derivatives(x[0], x[1], x[2], x[3], x[4], u_at(t))
+        return np.array([dp, dth, 0.0, dths, dthb + drive + gain * (x[4] - thb0)])
+
+    h = dt / _RK4_STEPS
+    x = x0
+    for k in range(_RK4_STEPS):
+        t = k * h
+        k1 = f(x, t)
+        k2 = f(x + 0.5 * h * k1, t + 0.5 * h)
+        k3 = f(x + 0.5 * h * k2, t + 0.5 * h)
+        k4 = f(x + h * k3, t + h)
+        x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
 
 
 class _NumpyCore(ContainerEKF, ABC):
@@ -90,25 +134,26 @@ class _NumpyCore(ContainerEKF, ABC):
 class FilterpyEKFCore(_NumpyCore):
     """ContainerEKF's step on filterpy.kalman.ExtendedKalmanFilter."""
 
-    def __init__(self, model: ContainerModel, **kwargs: float) -> None:
+    def __init__(self, model: ContainerModel, **kwargs: Any) -> None:  # ContainerEKF's keywords
         super().__init__(model, **kwargs)
         self.kf = ExtendedKalmanFilter(dim_x=N_STATE, dim_z=1)
 
     def _numpy_step(self, dt: float, ua: float, ub: float, du_transient: float) -> None:
         f, q, _ = transition(self, dt, ua, ub)
-        p0 = self.P
-        # the mean as ContainerEKF propagates it (the same model and step)
-        ContainerEKF._substep(self, dt, ua, ub, du_transient)
-        x_prior = np.array(self.x)
-        self.P = p0
+        x_prior = integrate_mean(self, dt, ua, ub, du_transient)
         kf = self.kf
-        kf.x = x_prior.reshape(N_STATE, 1)
+        kf.x = np.array(self.x).reshape(N_STATE, 1)
         kf.P = np.array(self.P)
         kf.F = f
         kf.Q = q
-        kf.predict_x = lambda u=0: None  # x⁻ is already set
-        # P⁻ = F P Fᵀ + Q
+
+        def predict_x(u: object = 0) -> None:
+            kf.x = x_prior.reshape(N_STATE, 1)
+
+        kf.predict_x = predict_x
+        # x⁻ = predict_x(),  P⁻ = F P Fᵀ + Q
         kf.predict()
+        self.rate_prior = self.model.rate(x_prior[0], x_prior[1], x_prior[2], x_prior[4], ub)
         self.set(kf.x.ravel(), kf.P)
 
     def update_scalar(self, i: int, nu: float, r_var: float, s: float, frozen: tuple[int, ...] = ()) -> None:
@@ -129,7 +174,7 @@ class FilterpyEKFCore(_NumpyCore):
 class FilterpyUKFCore(_NumpyCore):
     """The filter as an unscented Kalman filter (filterpy.kalman.UnscentedKalmanFilter)."""
 
-    def __init__(self, model: ContainerModel, **kwargs: float) -> None:
+    def __init__(self, model: ContainerModel, **kwargs: Any) -> None:  # ContainerEKF's keywords
         super().__init__(model, **kwargs)
         points = MerweScaledSigmaPoints(N_STATE, alpha=0.5, beta=2.0, kappa=0.0)
         self.kf = UnscentedKalmanFilter(dim_x=N_STATE, dim_z=1, dt=_NOMINAL_DT_S,
