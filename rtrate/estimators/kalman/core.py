@@ -275,6 +275,11 @@ class ContainerEKF:
     # -- conditioning -------------------------------------------------------------------
     def floor_eigenvalues(self) -> bool:
         """Floor the eigenvalues of P's correlation matrix; True if P had to be repaired."""
+        # a healthy P (nearly always) is left as it is: numpy's eigh and its array round
+        # trip cost 170 µs here, every 64 samples 2.7 µs per sample; the plain-float test
+        # below costs 5 µs (0.1 µs per sample)
+        if self._healthy():
+            return False
         p = np.array(self.P)
         p = 0.5 * (p + p.T)
         d = np.diagonal(p)
@@ -287,6 +292,38 @@ class ContainerEKF:
             p = corr * np.outer(sd, sd)
         self.P = p.tolist()
         return repaired
+
+    def _healthy(self) -> bool:
+        """P's diagonal at or above _DIAG_FLOOR and its correlation matrix C with λ_min > ε.
+
+        λ_min(C) > ε  ⇔  C − ε I is positive definite  ⇔  its Cholesky factor L exists:
+            L_jj = √(C_jj − ε − Σ_k<j L_jk²),  L_ij = (C_ij − Σ_k<j L_ik L_jk)/L_jj  (i > j)
+        """
+        P = self.P
+        sd = []
+        for i in range(N):
+            d = P[i][i]
+            if not d >= _DIAG_FLOOR[i]:  # also NaN
+                return False
+            sd.append(math.sqrt(d))
+        low: list[list[float]] = []
+        for i in range(N):
+            row = P[i]
+            li: list[float] = []
+            for j in range(i):
+                lj = low[j]
+                acc = row[j] / (sd[i] * sd[j])
+                for k in range(j):
+                    acc -= li[k] * lj[k]
+                li.append(acc / lj[j])
+            acc = 1.0 - _CORR_EIG_FLOOR
+            for v in li:
+                acc -= v * v
+            if not acc > 0.0:
+                return False
+            li.append(math.sqrt(acc))
+            low.append(li)
+        return True
 
     def finite(self) -> bool:
         """x and P are finite (a NaN or inf anywhere in P reaches its diagonal within a step)."""
