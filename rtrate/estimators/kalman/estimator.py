@@ -44,9 +44,9 @@ import numpy as np
 from rtrate.config.model import Config
 from rtrate.estimators.kalman.core import ContainerEKF
 from rtrate.estimators.kalman.health import (
+    DEGRADING_BITS,
     FilterGuard,
     HealthRules,
-    health_of,
     invalid_estimate,
     measurement_ok,
 )
@@ -71,7 +71,7 @@ from rtrate.estimators.kalman.prior import (
 )
 from rtrate.estimators.lagcomp import RateSmoother, lag_compensated_rate
 from rtrate.estimators.offset import PdOffsetEstimator
-from rtrate.values import Estimate, Measurement
+from rtrate.values import Estimate, Health, Measurement
 
 _SHIFT_ERROR = 0.05  # relative error of the PI-time shift ∫ṗ dt
 _NIS_ALPHA = 0.02  # EMA weight of the normalised innovation squared
@@ -123,6 +123,10 @@ class KalmanEstimator:
         self._min_p_i = max(config.estimator.isothermal.min_p_i_pa, 1.0)
         self._max_skew_s = config.timing.max_skew_s
         self._k_ambient = self.model.rate_coefficient(self._theta_a)
+        tube = dev.tube
+        # the same products as model.reynolds and model.rate_coefficient, precomputed
+        self._re_denominator = tube.channels * math.pi * tube.radius_m * self.model.mu_a_pa_s
+        self._c_flow_r = self.model.c_flow * self.model.r_gas
         self._ln_h_nominal = math.log(dev.heat_transfer_w_k)
         self._r_pi_base = kc.pi_noise_pa**2 + kc.pi_resolution_pa**2 / 12.0
         self._r_theta = kc.theta_sensor_noise_k**2
@@ -366,33 +370,37 @@ class KalmanEstimator:
 
     # -- output -------------------------------------------------------------------------
     def _estimate(self, m: Measurement, u: float, rate: float) -> Estimate:
-        ekf = self.ekf
-        x = ekf.x
+        # model.reynolds, model.rate_coefficient, HealthRules.converged and health_of
+        # written out, bits() and Estimate() called positionally: 3.6 → 2.6 µs (timeit)
+        x = self.ekf.x
         p_i, theta = x[I_P], x[I_THETA]
-        reynolds = self.model.reynolds(self._g)
+        t = m.timestamp_s
+        # Re = 2|G|/(n π r μ(θ_a))  (eq. 11)
+        reynolds = 2.0 * abs(self._g) / self._re_denominator
         rules = self._health
-        converged = rules.converged(ekf.P[I_THETA][I_THETA], self._sigma_rate)
+        converged = (self.ekf.P[I_THETA][I_THETA] <= rules.theta_valid_var_k2
+                     and self._sigma_rate <= rules.rate_valid_sigma_pa_s)
         if self._reset_pending and converged:
             self._reset_pending = False
-        bits = rules.bits(
-            resetting=self._reset_pending, converged=converged, nis=self._nis,
-            reynolds=reynolds, p_d_pa=m.p_d_pa, offset_at_bound=self.offset.at_bound,
-            since_theta_ok_s=m.timestamp_s - self._t_theta_ok,
-        )
+        bits = rules.bits(self._reset_pending, converged, self._nis, reynolds, m.p_d_pa,
+                          self.offset.at_bound, t - self._t_theta_ok)
+        if t < self._warm_until:
+            health = Health.INITIALISING
+        else:
+            health = Health.DEGRADED if bits & DEGRADING_BITS else Health.OK
         return Estimate(
-            timestamp_s=m.timestamp_s,
-            rate_pa_s=rate,
-            # p_b = p_i + p_d − b
-            pressure_pa=p_i + u,
-            temperature_k=theta,
-            health=health_of(bits, m.timestamp_s, self._warm_until),
-            reynolds=reynolds,
-            # T = 1/(K p_i)  (eq. 15)
-            time_constant_s=1.0 / (self.model.rate_coefficient(theta) * p_i),
-            health_bits=bits,
-            pd_offset_pa=self.offset.offset_pa,
-            heat_transfer_w_k=math.exp(x[I_H]),
-            temp_innovation_k=self._innovation_k,
+            t,
+            rate,
+            p_i + u,  # p_b = p_i + p_d − b
+            theta,
+            health,
+            reynolds,
+            # T = 1/(K p_i),  K = c R θ/V  (eq. 15)
+            1.0 / (self._c_flow_r * theta / self.model.volume_m3 * p_i),
+            bits,
+            self.offset.offset_pa,
+            math.exp(x[I_H]),
+            self._innovation_k,
         )
 
     def _invalid(self, m: Measurement) -> Estimate:

@@ -38,7 +38,7 @@ _PI_SIGNAL_LIMIT_PA = 1.2851e6  # PI_Pressure range
 _THETA_PLAUSIBLE_K = (150.0, 500.0)
 _NIS_DIVERGING = 6.0  # mean NIS above this: the filter does not fit the data
 _FLOOR_EVERY = 64  # steps between eigenvalue checks of P
-_DEGRADING = (HEALTH_FILTER_RESET | HEALTH_CORRECTION_UNAVAILABLE | HEALTH_LAMINAR_LIMIT
+DEGRADING_BITS = (HEALTH_FILTER_RESET | HEALTH_CORRECTION_UNAVAILABLE | HEALTH_LAMINAR_LIMIT
               | HEALTH_OFFSET_AT_BOUND)
 
 
@@ -60,25 +60,25 @@ def measurement_ok(m: Measurement, min_p_i_pa: float) -> bool:
 class HealthRules:
     """The thresholds of the health bits, from the config; see the module docstring."""
 
-    __slots__ = ("_pd_full_scale_pa", "_rate_valid_sigma_pa_s", "_re_limit",
-                 "_temp_sensor_window_s", "_theta_valid_var_k2")
+    __slots__ = ("_pd_full_scale_pa", "_re_limit", "_temp_sensor_window_s",
+                 "rate_valid_sigma_pa_s", "theta_valid_var_k2")
 
     def __init__(self, config: Config) -> None:
         kc = config.estimator.kalman
         dev = config.device
-        self._theta_valid_var_k2 = kc.theta_valid_sigma_k**2
-        self._rate_valid_sigma_pa_s = kc.rate_valid_sigma_pa_s
+        self.theta_valid_var_k2 = kc.theta_valid_sigma_k**2  # K²
+        self.rate_valid_sigma_pa_s = kc.rate_valid_sigma_pa_s
         self._re_limit = min(dev.max_reynolds, LAMINAR_REYNOLDS_LIMIT)
         self._pd_full_scale_pa = dev.pd_full_scale_pa
         self._temp_sensor_window_s = 2.0 * kc.theta_sensor_period_s + 0.5
 
     def converged(self, var_theta_k2: float, sigma_rate_pa_s: float) -> bool:
         """True when σ_θ² (K²) and σ of dp_i/dt (Pa/s) are within the valid limits."""
-        return (var_theta_k2 <= self._theta_valid_var_k2
-                and sigma_rate_pa_s <= self._rate_valid_sigma_pa_s)
+        return (var_theta_k2 <= self.theta_valid_var_k2
+                and sigma_rate_pa_s <= self.rate_valid_sigma_pa_s)
 
     def bits(
-        self, *, resetting: bool, converged: bool, nis: float, reynolds: float, p_d_pa: float,
+        self, resetting: bool, converged: bool, nis: float, reynolds: float, p_d_pa: float,
         offset_at_bound: bool, since_theta_ok_s: float,
     ) -> int:
         """The health bits of one estimate (``resetting``: a reset not yet converged)."""
@@ -127,7 +127,7 @@ def health_of(bits: int, t_s: float, warm_until_s: float) -> Health:
     """INITIALISING before ``warm_until_s``, else DEGRADED for a degrading bit, else OK."""
     if t_s < warm_until_s:
         return Health.INITIALISING
-    return Health.DEGRADED if bits & _DEGRADING else Health.OK
+    return Health.DEGRADED if bits & DEGRADING_BITS else Health.OK
 
 
 def invalid_estimate(
