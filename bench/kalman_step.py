@@ -5,6 +5,7 @@ and pairing, so the estimator sees exactly what ``rtrate replay`` gives it. Time
 
     lean          KalmanEstimator (plain-float EKF step, rtrate.estimators.kalman.core)
     filterpy-ekf  the same filter with filterpy's ExtendedKalmanFilter doing the matrix work
+                  and its own RK4 integration of the mean (rtrate.estimators.kalman.reference)
     filterpy-ukf  the same model as an UnscentedKalmanFilter (filterpy, Merwe sigma points)
     parts         the lean step's pieces, and filterpy's bare predict()+update() on fixed
                   5×5 matrices (its per-call overhead, without any model)
