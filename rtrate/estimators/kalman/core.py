@@ -152,9 +152,8 @@ class ContainerEKF:
             x1 += b1 * phi1 * d
         self.rate_prior = fp + a00 * (x0 - p) + a01 * (x1 - th) + a04 * (x4 - thb) + 0.5 * b0 * du
         self.x = [x0, x1, h, ths + dt * fs + 0.5 * dt2 * (gt - fs) / model.sensor_lag_s, x4]
-        # F: the same exponential treatment of the θ mode; only its non-zero entries
-        # (column 3 is e₃ times f33, row 2 is e₂: F P Fᵀ in 5×5 would be 250 products, this
-        # is 60 with the TI_SENSOR lag state and 40 without)
+        # F: the same exponential treatment of the θ mode; only its non-zero entries enter
+        # F P Fᵀ (column 3 is f33 e₃, row 2 is e₂)
         e11 = dt * phi1
         e01 = a01 * dt2 * phi2
         f10 = e11 * a10
@@ -212,6 +211,7 @@ class ContainerEKF:
         else:
             # without a TI_SENSOR nothing observes θ_s and it feeds no other state: its
             # row and column of P stay zero (P₃₃ at its start value), x[3] follows θ
+            # (predict 8.5 → 7.2 µs, timeit)
             n03 = n13 = n23 = n34 = 0.0
             n33 = p33
         self.P = [
@@ -261,7 +261,7 @@ class ContainerEKF:
             n23 = p2[3] - k2 * r3 - k3 * r2 + c2 * k3
             n33 = p3[3] - 2.0 * k3 * r3 + c3 * k3
             n34 = p3[4] - k3 * r4 - k4 * r3 + c3 * k4
-        else:  # θ_s's row is zero (i ≠ 3: k3 = r3 = 0), and so it stays
+        else:  # θ_s's row is zero (i ≠ 3: k3 = r3 = 0) and stays so (2.5 → 1.8 µs, timeit)
             n03 = n13 = n23 = n34 = 0.0
             n33 = p3[3]
         self.P = [
