@@ -70,7 +70,7 @@ class Linearisation(NamedTuple):
     mass_flow_kg_s: float  # G
 
 
-_new_linearisation = tuple.__new__  # Linearisation(...) by keywords costs about 0.4 µs more
+_new_linearisation = tuple.__new__  # from a tuple: 0.33 µs, Linearisation(13 args) 0.50 µs (timeit)
 
 
 class ContainerModel:
