@@ -44,9 +44,9 @@ import numpy as np
 from rtrate.config.model import Config
 from rtrate.estimators.kalman.core import ContainerEKF
 from rtrate.estimators.kalman.health import (
+    DEGRADING_BITS,
     FilterGuard,
     HealthRules,
-    health_of,
     invalid_estimate,
     measurement_ok,
 )
@@ -71,7 +71,7 @@ from rtrate.estimators.kalman.prior import (
 )
 from rtrate.estimators.lagcomp import RateSmoother, lag_compensated_rate
 from rtrate.estimators.offset import PdOffsetEstimator
-from rtrate.values import Estimate, Measurement
+from rtrate.values import Estimate, Health, Measurement
 
 _SHIFT_ERROR = 0.05  # relative error of the PI-time shift ∫ṗ dt
 _NIS_ALPHA = 0.02  # EMA weight of the normalised innovation squared
@@ -107,6 +107,7 @@ class KalmanEstimator:
 
             core_class = CORES[core]
         self._chamber_model = kc.tube_gas_temperature == "ntu"
+        self._sensor = config.can.theta_i is not None  # TI_SENSOR configured
         self.ekf = core_class(
             self.model,
             q_theta=kc.theta_process_noise_k2_s,
@@ -114,6 +115,7 @@ class KalmanEstimator:
             q_b=kc.chamber_temperature_process_noise_k2_s if self._chamber_model else 0.0,
             var_u=kc.pd_noise_pa**2,
             flow_error=kc.flow_model_error,
+            sensor=self._sensor,
         )
         self._dpb_output = (config.estimator.rate_output or "dpb_dt") == "dpb_dt"
         self._health = HealthRules(config)
@@ -121,6 +123,10 @@ class KalmanEstimator:
         self._min_p_i = max(config.estimator.isothermal.min_p_i_pa, 1.0)
         self._max_skew_s = config.timing.max_skew_s
         self._k_ambient = self.model.rate_coefficient(self._theta_a)
+        tube = dev.tube
+        # the same products as model.reynolds and model.rate_coefficient, precomputed
+        self._re_denominator = tube.channels * math.pi * tube.radius_m * self.model.mu_a_pa_s
+        self._c_flow_r = self.model.c_flow * self.model.r_gas
         self._ln_h_nominal = math.log(dev.heat_transfer_w_k)
         self._r_pi_base = kc.pi_noise_pa**2 + kc.pi_resolution_pa**2 / 12.0
         self._r_theta = kc.theta_sensor_noise_k**2
@@ -224,10 +230,10 @@ class KalmanEstimator:
         self._u = u
         self._t_pi_last = m.p_i_timestamp_s if m.p_i_timestamp_s is not None else math.nan
         lin = self.model.linearise(m.p_i_pa, theta0, self._ln_h_cal, theta_b0, u)
-        self._g = lin[12]
-        self._history.restart(m.timestamp_s, lin[0])
-        var_rate = self._var_pd * lin[9] ** 2
-        return self._estimate(m, u, self.smoother.update(0.0, lin[0], var_rate))
+        self._g = lin.mass_flow_kg_s
+        self._history.restart(m.timestamp_s, lin.rate_pa_s)
+        var_rate = self._var_pd * lin.fp_u**2
+        return self._estimate(m, u, self.smoother.update(0.0, lin.rate_pa_s, var_rate))
 
     def _reset_internal(self) -> None:
         self.resets += 1
@@ -264,7 +270,7 @@ class KalmanEstimator:
         elif u <= 0.0:
             frozen = (I_CHAMBER,)
         self._update_p_i(m, frozen)
-        if m.theta_sensor_k is not None:
+        if m.theta_sensor_k is not None and self._sensor:
             self._update_theta_sensor(t, m.theta_sensor_k, frozen)
         if not self._condition():
             return self._start(m, u)  # diverged: restart from this sample
@@ -272,9 +278,9 @@ class KalmanEstimator:
         theta = x[I_THETA]
         # dp_i/dt, its partial derivatives and dθ/dt at the posterior
         lin = self.model.linearise(x[I_P], theta, x[I_H], x[I_CHAMBER], u)
-        rate_i, f_p, f_theta, beta, dtheta = lin[0], lin[1], lin[2], lin[9], lin[11]
-        self._g = lin[12]
-        self._sigma_rate = ekf.rate_sigma(f_p, f_theta, lin[3], lin[4])
+        rate_i, f_p, f_theta, beta, dtheta = lin.rate_pa_s, lin.fp_p, lin.fp_theta, lin.fp_u, lin.dtheta_k_s
+        self._g = lin.mass_flow_kg_s
+        self._sigma_rate = ekf.rate_sigma(f_p, f_theta, lin.fp_ln_h, lin.fp_theta_b)
         self._history.push(t, rate_i)
         # φ = dr_b/dt − (∂f/∂p_i) r_i − (∂f/∂θ) dθ/dt;  r_b = r_i + du/dt|_k
         phi = self.smoother.slope - f_p * rate_i - f_theta * dtheta
@@ -364,33 +370,37 @@ class KalmanEstimator:
 
     # -- output -------------------------------------------------------------------------
     def _estimate(self, m: Measurement, u: float, rate: float) -> Estimate:
-        ekf = self.ekf
-        x = ekf.x
+        # model.reynolds, model.rate_coefficient, HealthRules.converged and health_of
+        # written out, bits() and Estimate() called positionally: 3.6 → 2.6 µs (timeit)
+        x = self.ekf.x
         p_i, theta = x[I_P], x[I_THETA]
-        reynolds = self.model.reynolds(self._g)
+        t = m.timestamp_s
+        # Re = 2|G|/(n π r μ(θ_a))  (eq. 11)
+        reynolds = 2.0 * abs(self._g) / self._re_denominator
         rules = self._health
-        converged = rules.converged(ekf.P[I_THETA][I_THETA], self._sigma_rate)
+        converged = (self.ekf.P[I_THETA][I_THETA] <= rules.theta_valid_var_k2
+                     and self._sigma_rate <= rules.rate_valid_sigma_pa_s)
         if self._reset_pending and converged:
             self._reset_pending = False
-        bits = rules.bits(
-            resetting=self._reset_pending, converged=converged, nis=self._nis,
-            reynolds=reynolds, p_d_pa=m.p_d_pa, offset_at_bound=self.offset.at_bound,
-            since_theta_ok_s=m.timestamp_s - self._t_theta_ok,
-        )
+        bits = rules.bits(self._reset_pending, converged, self._nis, reynolds, m.p_d_pa,
+                          self.offset.at_bound, t - self._t_theta_ok)
+        if t < self._warm_until:
+            health = Health.INITIALISING
+        else:
+            health = Health.DEGRADED if bits & DEGRADING_BITS else Health.OK
         return Estimate(
-            timestamp_s=m.timestamp_s,
-            rate_pa_s=rate,
-            # p_b = p_i + p_d − b
-            pressure_pa=p_i + u,
-            temperature_k=theta,
-            health=health_of(bits, m.timestamp_s, self._warm_until),
-            reynolds=reynolds,
-            # T = 1/(K p_i)  (eq. 15)
-            time_constant_s=1.0 / (self.model.rate_coefficient(theta) * p_i),
-            health_bits=bits,
-            pd_offset_pa=self.offset.offset_pa,
-            heat_transfer_w_k=math.exp(x[I_H]),
-            temp_innovation_k=self._innovation_k,
+            t,
+            rate,
+            p_i + u,  # p_b = p_i + p_d − b
+            theta,
+            health,
+            reynolds,
+            # T = 1/(K p_i),  K = c R θ/V  (eq. 15)
+            1.0 / (self._c_flow_r * theta / self.model.volume_m3 * p_i),
+            bits,
+            self.offset.offset_pa,
+            math.exp(x[I_H]),
+            self._innovation_k,
         )
 
     def _invalid(self, m: Measurement) -> Estimate:
