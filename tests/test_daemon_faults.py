@@ -58,7 +58,7 @@ def test_enobufs_is_retried_a_bounded_number_of_times_then_counted_as_dropped(
 def test_a_transmit_queue_that_stays_full_for_a_second_reopens_the_bus(tmp_path: Path) -> None:
     clock, medium, _tap, service = scripted(tmp_path)
     service.start()
-    medium.send_faults.extend([can_error(errno.ENOBUFS)] * 150)  # > 1 s of keep-alives
+    medium.send_faults.extend([can_error(errno.ENOBUFS)] * 200)  # > 1 s of output (150 frames/s)
     run_until(service, clock, START + 1.3)
     assert service.stats.bus_faults == 1 and service.stats.reopens == 1
     assert len(medium.opens) == 2

@@ -11,8 +11,9 @@ shed: counted, not processed, and the pipeline's clock is only advanced to it, s
 backlog costs one read per frame and the output clock never sees a jump. A frame that
 would be sent later than its freshness allows is not sent (counted as late): a VALID or
 DEGRADED BRAKE_RATE frame whose inputs are older than ``timing.stale_timeout_s`` on the
-receive clock when it is due to go out, any other frame more than a keep-alive period
-plus the hold-back after its time. Kernel receive-queue drops (SO_RXQ_OVFL) are counted
+receive clock when it is due to go out, and the periodic frames the output clock owes for
+the times of shed frames (a burst of back-dated keep-alives helps nobody). A late
+keep-alive or DIAG page is still sent: it claims nothing about the inputs. Kernel receive-queue drops (SO_RXQ_OVFL) are counted
 and logged. None of this happens while the daemon keeps up.
 
 Tick rule (why live output equals replay output). A received frame goes to
@@ -261,7 +262,9 @@ class Service:
                            self.stats.shed)
         if shed and last_t > self._ref_t:
             self._ref_t = last_t
-            self._emit(self._pipeline_call(lambda p: p.advance(last_t)), Cause.TICK)
+            now = self.clock.time()
+            for past in self._pipeline_call(lambda p: p.advance(last_t)):
+                self._on_late(past, now - past.timestamp_s, Cause.TICK)  # not a burst of them
         return frame
 
     def _on_kernel_drops(self, total: int) -> None:
@@ -328,11 +331,10 @@ class Service:
         rate_id = pipeline.rate_frame_id
         now = self.clock.time()
         stale_s = self.config.timing.stale_timeout_s
-        late_s = self.config.timing.keepalive_period_s + self.hold_back_s
         for frame in frames:
             age = now - frame.timestamp_s
-            if age > late_s or (age > stale_s and pipeline.carries_estimate(frame)):
-                self._on_late(frame, age, cause)
+            if age > stale_s and pipeline.carries_estimate(frame):
+                self._on_late(frame, age, cause)  # never an old input published as valid
                 continue
             sent = False
             bus = self._bus

@@ -149,3 +149,14 @@ def make_bus(vcan_channel: str) -> Iterator[Callable[..., Any]]:
     for bus in reversed(buses):
         with contextlib.suppress(Exception):
             bus.shutdown()
+
+
+@pytest.fixture
+def ip_tool() -> str:
+    """ip(8), for tests that take interfaces down or delete them (they need root)."""
+    if os.geteuid() != 0:
+        pytest.skip("needs root to take the interface down")
+    ip = shutil.which("ip") or shutil.which("ip", path="/usr/sbin:/sbin:/usr/bin:/bin")
+    if ip is None:
+        pytest.skip("ip(8) not found")
+    return ip

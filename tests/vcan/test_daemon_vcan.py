@@ -7,8 +7,6 @@ because the daemon's reopen backoff runs on the real clock.
 
 from __future__ import annotations
 
-import os
-import shutil
 import subprocess
 import threading
 import time
@@ -143,23 +141,14 @@ def test_error_frames_reach_the_daemon_through_its_kernel_filter(
     assert any(f.is_error_frame for f in recorder.received)
 
 
-def _ip() -> str:
-    if os.geteuid() != 0:
-        pytest.skip("needs root to take the interface down")
-    ip = shutil.which("ip") or shutil.which("ip", path="/usr/sbin:/sbin:/usr/bin:/bin")
-    if ip is None:
-        pytest.skip("ip(8) not found")
-    return ip
-
-
 def _run(*cmd: str) -> None:
     subprocess.run(cmd, check=True, capture_output=True, timeout=30)
 
 
 @pytest.fixture
-def own_vcan(vcan_channel: str) -> Iterator[str]:
+def own_vcan(vcan_channel: str, ip_tool: str) -> Iterator[str]:
     """A private vcan interface the test may take down and delete."""
-    ip = _ip()
+    ip = ip_tool
     name = f"rtv{uuid.uuid4().hex[:6]}"
     try:
         _run(ip, "link", "add", "dev", name, "type", "vcan")
@@ -170,8 +159,9 @@ def own_vcan(vcan_channel: str) -> Iterator[str]:
     subprocess.run([ip, "link", "del", "dev", name], capture_output=True, timeout=30, check=False)
 
 
-def test_link_down_and_up_reopens_the_bus_and_output_resumes(tmp_path: Path, own_vcan: str) -> None:
-    ip = _ip()
+def test_link_down_and_up_reopens_the_bus_and_output_resumes(tmp_path: Path, own_vcan: str,
+                                                              ip_tool: str) -> None:
+    ip = ip_tool
     recorder = Recorder()
     service = _service(tmp_path, own_vcan, recorder)
     with Running(service):
@@ -188,8 +178,9 @@ def test_link_down_and_up_reopens_the_bus_and_output_resumes(tmp_path: Path, own
     assert service.stats.bus_faults >= 1
 
 
-def test_interface_removed_and_recreated_reopens_the_bus(tmp_path: Path, own_vcan: str) -> None:
-    ip = _ip()
+def test_interface_removed_and_recreated_reopens_the_bus(tmp_path: Path, own_vcan: str,
+                                                         ip_tool: str) -> None:
+    ip = ip_tool
     recorder = Recorder()
     service = _service(tmp_path, own_vcan, recorder)
     with Running(service):

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import itertools
 import os
 import re
 import shutil
@@ -134,15 +135,6 @@ def _tool(name: str) -> str:
             pytest.fail(message, pytrace=False)
         pytest.skip(message)
     return path
-
-
-def _ip() -> str:
-    if os.geteuid() != 0:
-        pytest.skip("needs root to take the interface down")
-    ip = shutil.which("ip") or shutil.which("ip", path="/usr/sbin:/sbin:/usr/bin:/bin")
-    if ip is None:
-        pytest.skip("ip(8) not found")
-    return ip
 
 
 def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
@@ -294,18 +286,34 @@ def _replay_outputs(received: list[Frame], received_log: Path, start_text: str, 
     (1 us) start, the start within +-0.5 us for which the pipeline reproduces the live output
     (the order of a periodic frame due within 1 us of a frame's timestamp depends on it)."""
     replay = _run_replay(received_log, config, start_text, tmp / "replay.log")
-    live_keys = [f.key for f in live]
-    if live_keys[:len(replay.frames)] == [f.key for f in replay.frames]:
+    if _match(live, replay.frames) is not None:
         return replay
     logged = float(start_text)
     for step in (1, -1, 2, -2, 3, -3, 4, -4, 5, -5):
         start = logged + step * 1e-7
         keys = _pipeline_outputs(received, start, config)
-        if live_keys[:len(keys)] == keys:
+        if _match(live, [Frame(0.0, can_id, data) for can_id, data in keys]) is not None:
             print(f"live output matched with the start at {step * 0.1:+.1f} us from the logged "
                   f"{start_text} (the daemon logs its start rounded to 1 us)")
             return _run_replay(received_log, config, repr(start), tmp / "replay.log")
     return replay
+
+
+def _match(live: list[Frame], replay: list[Frame]) -> tuple[int, list[Frame]] | None:
+    """Live against replay, in order: (live frames matched, replay frames the daemon withheld),
+    or None at the first difference. Only VALID or DEGRADED BRAKE_RATE frames may be missing
+    from live: the ones the daemon did not send because their inputs were older than the
+    stale timeout when they were due (it counts them as late); everything it sent is the
+    replay's frame, byte for byte."""
+    i, withheld = 0, []
+    for frame in replay:
+        if i < len(live) and live[i].key == frame.key:
+            i += 1
+        elif frame.can_id == RATE_ID and rate_status(frame.data) in (VALID, DEGRADED):
+            withheld.append(frame)
+        else:
+            return None
+    return i, withheld
 
 
 def _first_difference(live: list[Frame], replay: list[Frame]) -> str:
@@ -340,15 +348,18 @@ def _decode(db: Any, frames: list[Frame]) -> list[dict[str, Any]]:
     return [db.decode_message(f.can_id, f.data, decode_choices=False) for f in frames]
 
 
-def _check_e2e(frames: list[Frame]) -> None:
-    """Alive counters +1 mod 16 per message and CRCs right: nothing lost, nothing altered."""
+def _check_e2e(frames: list[Frame], withheld: int = 0) -> None:
+    """CRCs right and alive counters +1 mod 16 per message: nothing altered, and nothing lost
+    but the ``withheld`` BRAKE_RATE frames (late estimates the daemon counted)."""
     for can_id, data_id in ((RATE_ID, RATE_DATA_ID), (DIAG_ID, DIAG_DATA_ID)):
         mine = [f for f in frames if f.can_id == can_id]
         assert mine, f"no {can_id:08X} frames"
         assert all(e2e_ok(f.data, data_id) for f in mine), f"CRC error in {can_id:08X}"
         counters = [f.data[6] & 0x0F for f in mine]
-        gaps = [i for i in range(1, len(counters)) if counters[i] != (counters[i - 1] + 1) % 16]
-        assert not gaps, f"{can_id:08X}: alive counter gaps at {gaps[:5]} (frames lost?)"
+        missing = sum((b - a - 1) % 16 for a, b in itertools.pairwise(counters))
+        expected = withheld if can_id == RATE_ID else 0
+        assert missing <= expected, f"{can_id:08X}: {missing} frames missing by their alive " \
+            f"counters, {expected} withheld by the daemon (frames lost?)"
 
 
 def _last_diag(frames: list[Frame], db: Any, page: int) -> dict[str, Any]:
@@ -405,16 +416,18 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     write_candump(received_log, received, "can0")
     start_text = daemon.start_text
     replay = _replay_outputs(received, received_log, start_text, config, live, tmp_path)
-    n = len(replay.frames)
-    assert [f.key for f in live[:n]] == [f.key for f in replay.frames], \
-        _first_difference(live, replay.frames)
+    matched = _match(live, replay.frames)
+    assert matched is not None, _first_difference(live, replay.frames)
+    n, withheld = matched
+    assert len(withheld) == int(stopped["late"]), (len(withheld), stopped)
+    sent = [f for f in replay.frames if f not in withheld]
     # The same, decoded with cantools: values and statuses, frame by frame.
-    assert _decode(db, live[:n]) == _decode(db, replay.frames)
+    assert _decode(db, live[:n]) == _decode(db, sent)
 
     tail = live[n:]
     assert tail and tail[-1].can_id == RATE_ID and rate_status(tail[-1].data) == NOT_AVAILABLE
     assert {rate_status(f.data) for f in tail[:-1] if f.can_id == RATE_ID} == {INVALID_INPUT}
-    _check_e2e(live)
+    _check_e2e(live, len(withheld))
 
     # One BRAKE_RATE frame per PD sample (paired with a PI sample within max_skew).
     statuses = Counter(rate_status(f.data) for f in live if f.can_id == RATE_ID)
@@ -447,10 +460,10 @@ def test_flood_of_unrelated_ids_is_kept_out_and_changes_nothing(
 
 
 def test_link_down_and_up_during_a_run_is_survived(
-        sensor_log: SensorLog, vcan_channel: str, tmp_path: Path) -> None:
+        sensor_log: SensorLog, vcan_channel: str, tmp_path: Path, ip_tool: str) -> None:
     import cantools
 
-    ip = _ip()
+    ip = ip_tool
     db = cantools.database.load_file(str(DBC))
     iface = vcan_channel
     # The log in two parts: canplayer ends at ENETDOWN, so it plays one before, one after.
@@ -509,13 +522,13 @@ def test_link_down_and_up_during_a_run_is_survived(
     assert gap > marks["up_start"] - marks["down_done"], gap
     later = [rate_status(f.data) for f in after if f.can_id == RATE_ID and f.t >= marks["part2"]]
     assert VALID in later and later[-1] == NOT_AVAILABLE, later[-5:]
-    # E2E intact on each side; the frames produced while down were dropped (counter gap).
-    for part in (before, after):
-        _check_e2e(part)
-    bus = _last_diag(live, db, 2)
-    assert bus["DIAG_BusReopens"] == 1 and bus["DIAG_TxDropped"] >= 1, bus
     stopped = stop_figures(log)
     assert stopped, log
+    # E2E intact on each side; the frames produced while down were dropped (counter gap).
+    for part in (before, after):
+        _check_e2e(part, int(stopped["late"]))
+    bus = _last_diag(live, db, 2)
+    assert bus["DIAG_BusReopens"] == 1 and bus["DIAG_TxDropped"] >= 1, bus
     assert int(stopped["reopens"]) == 1 and int(stopped["bus"]) >= 1, log
     # A frame whose write the kernel accepted just as the link went down is counted as sent
     # but never looped back to candump: at most that one frame may be missing.
@@ -529,8 +542,8 @@ def test_link_down_and_up_during_a_run_is_survived(
 
 def test_kernel_receive_queue_drops_are_counted_exactly(vcan_channel: str, tmp_path: Path) -> None:
     """The daemon stopped (SIGSTOP) while 5,000 sensor frames arrive: its socket's receive
-    queue overflows; once it runs again, kernel drops (SO_RXQ_OVFL) + frames it read =
-    frames sent, and the drops are in its log and its stop line."""
+    queue overflows; once it runs again (and a few more frames carry the kernel's count),
+    kernel drops (SO_RXQ_OVFL) + frames it read = frames sent, in its log and stop line."""
     iface = vcan_channel
     config = write_config(tmp_path / "rtrate.yaml", iface)
     daemon = DaemonProcess(config, cwd=tmp_path, timeout_s=START_TIMEOUT_S)
@@ -551,8 +564,19 @@ def test_kernel_receive_queue_drops_are_counted_exactly(vcan_channel: str, tmp_p
         finally:
             sock.close()
         daemon.signal(signal.SIGCONT)
-        daemon.wait_for(re.compile(r"the kernel dropped \d+ received frames"), WAIT_S)
         time.sleep(2.0)  # it reads what was queued
+        # the kernel attaches its running drop count to the frames it queues after the
+        # drops (SO_RXQ_OVFL), so the daemon learns of them with the next frames
+        sock = open_raw(iface)
+        try:
+            for _ in range(20):
+                sock.send(payload)
+                sent += 1
+                time.sleep(0.01)
+        finally:
+            sock.close()
+        daemon.wait_for(re.compile(r"the kernel dropped \d+ received frames"), WAIT_S)
+        time.sleep(1.0)
         rc = daemon.stop()
     finally:
         daemon.signal(signal.SIGCONT)
