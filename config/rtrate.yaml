@@ -47,6 +47,7 @@ timing:
   diag_period_s: 0.100
   temperature_stale_s: 0.5
   timestamp_jump_s: 1.0       # larger gaps (or time going backwards) reset the pipeline
+  shed_after_s: 0.1           # live: sensor frames older than this when read are skipped (counted)
 
 estimator:
   kind: isothermal            # isothermal (paper eq. 10) | kalman (temperature correction)

@@ -67,6 +67,8 @@ def test_relative_dbc_path_resolves_against_the_config_file(tmp_path: Path) -> N
         ("can: {outputs: {brake_rate: {period_s: 1}}}", "can.outputs.brake_rate.period_s", "unknown key"),
         ("timing: {max_skew_s: 0}", "timing.max_skew_s", "expected a value > 0"),
         ("timing: {max_skew_s: 0.01}", "timing.max_skew_s", "expected less than timing.stale_timeout_s"),
+        ("timing: {shed_after_s: 0.004}", "timing.shed_after_s", "expected more than timing.stale_timeout_s"),
+        ("timing: {shed_after_s: 2.0}", "timing.shed_after_s", "and less than timing.timestamp_jump_s"),
         ("estimator: {kind: magic}", "estimator.kind", "expected one of isothermal, kalman, got 'magic'"),
         ("estimator: {rate_output: dpx_dt}", "estimator.rate_output", "expected one of dpi_dt, dpb_dt"),
         ("estimator: {kalman: {gate_sigma: 0.1}}", "estimator.kalman.gate_sigma", "expected a value >= 1"),

@@ -216,7 +216,7 @@ def test_loop_timing_defaults_bound_the_wait_and_shed_only_far_behind(tmp_path: 
     config = make_config(tmp_path)
     timing = LoopTiming()
     assert timing.max_wait_s <= 0.1  # signals and a finished reload are seen within it
-    assert timing.shed_after_s >= 10 * config.timing.keepalive_period_s
+    assert config.timing.shed_after_s >= 10 * config.timing.keepalive_period_s
     assert timing.backoff_initial_s == 0.1 and timing.backoff_max_s == 2.0
 
 
@@ -303,7 +303,7 @@ def test_a_backlog_is_shed_and_the_output_goes_on_invalid_not_initialising(tmp_p
     run_until(service, clock, T0 + 0.55)
     now = T0 + 0.45
     backlog = [f for f in frames if T0 + 0.1 <= f.timestamp_s < now]
-    shed = [f for f in backlog if f.timestamp_s < now - service.timing.shed_after_s]
+    shed = [f for f in backlog if f.timestamp_s < now - service.config.timing.shed_after_s]
     assert abs(service.stats.shed - len(shed)) <= 2 and len(shed) > 400
     assert service.pipeline.counters.rx_shed == service.stats.shed
     statuses = [s for _, s in _sent_rate(service, medium, after=T0 + 0.1)]

@@ -102,6 +102,9 @@ class TimingConfig:
     diag_period_s: float
     temperature_stale_s: float
     timestamp_jump_s: float  # a gap or backwards step larger than this resets the pipeline
+    # live only: a sensor frame older than this when the daemon reads it is shed (counted,
+    # not processed): the daemon fell behind, and working through the backlog helps nobody
+    shed_after_s: float = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -306,10 +309,13 @@ def _parse_timing(s: Section) -> TimingConfig:
         diag_period_s=s.number("diag_period_s", 0.100, min_value=0.01, max_value=60.0, unit="s"),
         temperature_stale_s=s.number("temperature_stale_s", 0.5, min_value=0.0, max_value=60.0, exclusive_min=True, unit="s"),
         timestamp_jump_s=s.number("timestamp_jump_s", 1.0, min_value=0.01, max_value=3600.0, unit="s"),
+        shed_after_s=s.number("shed_after_s", 0.1, min_value=0.0, max_value=60.0, exclusive_min=True, unit="s"),
     )
     s.done()
     if timing.max_skew_s >= timing.stale_timeout_s:
         raise ConfigError("timing.max_skew_s", f"expected less than timing.stale_timeout_s ({timing.stale_timeout_s:g} s), got {timing.max_skew_s:g}")
+    if not timing.stale_timeout_s < timing.shed_after_s < timing.timestamp_jump_s:
+        raise ConfigError("timing.shed_after_s", f"expected more than timing.stale_timeout_s ({timing.stale_timeout_s:g} s) and less than timing.timestamp_jump_s ({timing.timestamp_jump_s:g} s), got {timing.shed_after_s:g}")
     return timing
 
 

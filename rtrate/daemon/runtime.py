@@ -73,11 +73,6 @@ class LoopTiming:
     # finished background reload. The wait ends earlier at the next periodic output (a
     # keep-alive at most every keepalive_period_s), watchdog ping or STATUS= update.
     max_wait_s: float = 0.05
-    # A sensor frame older than this when read is shed (counted, not processed): its
-    # estimate could not be published in time anyway (stale_timeout_s is 5 ms), and
-    # skipping it brings the loop back to the present instead of working through a
-    # backlog; 100 ms is ten keep-alive periods, far beyond any pause of a loop that keeps up.
-    shed_after_s: float = 0.1
     status_period_s: float = 1.0
     backoff_initial_s: float = 0.1
     backoff_max_s: float = 2.0

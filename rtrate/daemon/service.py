@@ -6,7 +6,7 @@ plus the hold-back below, the watchdog ping, the STATUS= line, at most
 ``LoopTiming.max_wait_s``. A queued frame is read at once, so the loop works through what
 is queued before it sleeps again, and it ticks only when a whole wait passed without one.
 
-Real time when behind. A sensor frame older than ``LoopTiming.shed_after_s`` when read is
+Real time when behind. A sensor frame older than ``timing.shed_after_s`` (100 ms) when read is
 shed: counted, not processed, and the pipeline's clock is only advanced to it, so a
 backlog costs one read per frame and the output clock never sees a jump. A frame that
 would be sent later than its freshness allows is not sent (counted as late): a VALID or
@@ -208,7 +208,7 @@ class Service:
         if frame is None:
             self._tick()
         else:
-            if frame.timestamp_s < self.clock.time() - self.timing.shed_after_s:
+            if frame.timestamp_s < self.clock.time() - self.config.timing.shed_after_s:
                 frame = self._shed(bus, frame)
             if frame is not None:
                 self._on_frame(frame)
@@ -236,7 +236,7 @@ class Service:
         past times is too old to send (counted as late). Returns the first frame young
         enough to process, or None when the queue ran empty.
         """
-        oldest_kept = self.clock.time() - self.timing.shed_after_s
+        oldest_kept = self.clock.time() - self.config.timing.shed_after_s
         shed = 0
         last_t = frame.timestamp_s
         tap = self._tap
@@ -258,7 +258,7 @@ class Service:
         self.pipeline.note_shed(self.stats.shed)
         self._throttle.log("shed", self.clock.monotonic(), logging.WARNING,
                            "the loop fell behind: %d sensor frames older than %.0f ms when read "
-                           "were shed (%d so far)", shed, self.timing.shed_after_s * 1e3,
+                           "were shed (%d so far)", shed, self.config.timing.shed_after_s * 1e3,
                            self.stats.shed)
         if shed and last_t > self._ref_t:
             self._ref_t = last_t

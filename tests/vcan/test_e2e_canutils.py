@@ -160,9 +160,11 @@ def write_config(path: Path, iface: str) -> Path:
     more than that after the previous one (or the start), and ``replay --start`` cannot
     reproduce the idle ticks' keep-alives across such a restart; in an emulated VM the
     first frame may come more than 1 s after the daemon's start. ``max_skew_s`` and
-    ``stale_timeout_s`` are multiplied by SLOWDOWN, as the log's time is. Nothing else changes.
+    ``stale_timeout_s`` are multiplied by SLOWDOWN, as the log's time is, and so is the
+    daemon's ``shed_after_s``. Nothing else changes.
     """
-    return vcan_config(path, iface, scale=SLOWDOWN, settings={"timestamp_jump_s": "5.0"})
+    return vcan_config(path, iface, scale=SLOWDOWN, settings={
+        "timestamp_jump_s": "5.0", "shed_after_s": repr(0.1 * SLOWDOWN)})
 
 
 def canplayer(log: Path, iface: str) -> subprocess.CompletedProcess[str]:
@@ -299,6 +301,14 @@ def _replay_outputs(received: list[Frame], received_log: Path, start_text: str, 
     return replay
 
 
+def _same(live: Frame, replay: Frame) -> bool:
+    """The same frame; for DIAG page 4 (the live daemon's real-time counters, which replay
+    cannot know: 0 there) the same page and alive counter."""
+    if live.can_id == replay.can_id == DIAG_ID and diag_page(live.data) == 4:
+        return diag_page(replay.data) == 4 and live.data[6] == replay.data[6]
+    return live.key == replay.key
+
+
 def _match(live: list[Frame], replay: list[Frame]) -> tuple[int, list[Frame]] | None:
     """Live against replay, in order: (live frames matched, replay frames the daemon withheld),
     or None at the first difference. Only VALID or DEGRADED BRAKE_RATE frames may be missing
@@ -307,7 +317,7 @@ def _match(live: list[Frame], replay: list[Frame]) -> tuple[int, list[Frame]] | 
     replay's frame, byte for byte."""
     i, withheld = 0, []
     for frame in replay:
-        if i < len(live) and live[i].key == frame.key:
+        if i < len(live) and _same(live[i], frame):
             i += 1
         elif frame.can_id == RATE_ID and rate_status(frame.data) in (VALID, DEGRADED):
             withheld.append(frame)
@@ -316,15 +326,21 @@ def _match(live: list[Frame], replay: list[Frame]) -> tuple[int, list[Frame]] | 
     return i, withheld
 
 
-def _first_difference(live: list[Frame], replay: list[Frame]) -> str:
-    for i, (a, b) in enumerate(zip(live, replay, strict=False)):
-        if a.key != b.key:
-            lo = max(0, i - 3)
-            return "\n".join(
-                [f"first difference at output {i} of {len(replay)}:"]
-                + [f"  live   {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in live[lo:i + 4]]
-                + [f"  replay {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in replay[lo:i + 4]])
-    return f"live has {len(live)} frames, replay {len(replay)}"
+def _first_difference(live: list[Frame], replay: list[Frame], log: str = "") -> str:
+    """Where :func:`_match` fails: the frames around it on both sides, and the daemon's log."""
+    i = j = 0
+    while j < len(replay):
+        if i < len(live) and _same(live[i], replay[j]):
+            i += 1
+        elif not (replay[j].can_id == RATE_ID and rate_status(replay[j].data) in (VALID, DEGRADED)):
+            break
+        j += 1
+    lo_i, lo_j = max(0, i - 4), max(0, j - 4)
+    return "\n".join(
+        [f"live frame {i} of {len(live)} does not follow replay frame {j} of {len(replay)}:"]
+        + [f"  live   {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in live[lo_i:i + 4]]
+        + [f"  replay {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in replay[lo_j:j + 4]]
+        + ([log] if log else []))
 
 
 def _losses(live: list[Frame], received: list[Frame], log: str) -> str:
@@ -415,14 +431,25 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     received_log = tmp_path / "received.log"
     write_candump(received_log, received, "can0")
     start_text = daemon.start_text
+    # More than shed_after_s behind, the daemon skips frames unprocessed: then its state is
+    # no longer replay's, and this comparison cannot hold (the frames it sent were all
+    # fresh, but that is another test's point).
+    assert int(stopped["shed"]) == 0, f"the daemon fell behind and shed frames:\n{log}"
     replay = _replay_outputs(received, received_log, start_text, config, live, tmp_path)
     matched = _match(live, replay.frames)
-    assert matched is not None, _first_difference(live, replay.frames)
+    assert matched is not None, _first_difference(live, replay.frames, log)
     n, withheld = matched
     assert len(withheld) == int(stopped["late"]), (len(withheld), stopped)
     sent = [f for f in replay.frames if f not in withheld]
-    # The same, decoded with cantools: values and statuses, frame by frame.
-    assert _decode(db, live[:n]) == _decode(db, sent)
+    # The same, decoded with cantools: values and statuses, frame by frame (DIAG page 4,
+    # the daemon's own real-time counters, is 0 in replay: checked against its stop line).
+    def common(frames: list[Frame]) -> list[Frame]:
+        return [f for f in frames if not (f.can_id == DIAG_ID and diag_page(f.data) == 4)]
+
+    assert _decode(db, common(live[:n])) == _decode(db, common(sent))
+    behind = _last_diag(live, db, 4)
+    assert (behind["DIAG_TxLate"], behind["DIAG_RxShed"], behind["DIAG_RxOverflow"]) == (
+        int(stopped["late"]) % 250, int(stopped["shed"]) % 64000, 0), (behind, stopped)
 
     tail = live[n:]
     assert tail and tail[-1].can_id == RATE_ID and rate_status(tail[-1].data) == NOT_AVAILABLE
