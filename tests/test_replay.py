@@ -44,7 +44,7 @@ def test_replay_output_decodes_with_cantools_and_matches_the_csv(tmp_path: Path)
     summary = replay(log, CONFIG, output=out, csv_path=csv)
     assert summary.sensor_frames == summary.accepted == 600
     assert summary.outputs_by_status == {"VALID": 300, "INITIALISING": 1}
-    assert summary.diag_frames == 4 * 2  # at 0.1 s and 0.2 s (the log ends before 0.3 s)
+    assert summary.diag_frames == 5 * 2  # five pages at 0.1 s and 0.2 s (the log ends before 0.3 s)
     rows = csv.read_text().splitlines()
     assert rows[0] + "\n" == CSV_HEADER
     frames = [line for line in out.read_text().splitlines() if "0CFF6090#" in line]

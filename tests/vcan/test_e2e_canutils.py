@@ -471,7 +471,8 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
         bus_rate = f"; {(tx_after - tx_before) / play_s:.0f} frames/s on the bus while playing"
     print(f"\nlive == replay{' under a flood' if with_flood else ''}: {n} frames; "
           f"{replay.estimates} BRAKE_RATE estimates for {pd_frames} PD frames ({replay.unpaired} "
-          f"unpaired); statuses {dict(sorted(statuses.items()))}; tail {len(tail)}; pace 1/{SLOWDOWN:g}; "
+          f"unpaired); {len(withheld)} estimates withheld as late; statuses "
+          f"{dict(sorted(statuses.items()))}; tail {len(tail)}; pace 1/{SLOWDOWN:g}; "
           f"first sensor frame {received[0].t - replay.start_s:.3f} s after the start{bus_rate}")
 
 
