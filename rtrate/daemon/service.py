@@ -227,7 +227,7 @@ class Service:
         wait = min(self.timing.max_wait_s, due, self._next_status - mono)
         return max(0.0, wait)
 
-    def _shed(self, bus: LiveBus, frame: CanFrame) -> CanFrame | None:
+    def _shed(self, bus: LiveBus, first: CanFrame) -> CanFrame | None:
         """The loop fell behind: skip the queued frames too old to matter, in one sweep.
 
         Sensor frames older than ``shed_after_s`` are read and counted, not processed (error
@@ -238,7 +238,8 @@ class Service:
         """
         oldest_kept = self.clock.time() - self.config.timing.shed_after_s
         shed = 0
-        last_t = frame.timestamp_s
+        frame: CanFrame | None = first
+        last_t = first.timestamp_s
         tap = self._tap
         try:
             while frame is not None and frame.timestamp_s < oldest_kept:
