@@ -27,7 +27,7 @@ from rtrate.daemon.service import Service, sensor_ids
 from rtrate.errors import ConfigError
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame
-from tests.test_daemon_fakes import PD_ID, PI_ID, FakeClock, Medium, make_config
+from tests.support.fakes import PD_ID, PI_ID, FakeClock, Medium, make_config
 
 CAN_EFF_FLAG = 0x80000000
 TI_ID = 0x18FF5282

@@ -14,9 +14,8 @@ from rtrate.daemon.service import Service
 from rtrate.errors import BusError, RtrateError
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame, RateStatus
+from tests.support.fakes import RATE_ID, START, FakeClock, Medium, Tap, fill, make_config, run_until
 from tests.synth import T0, stream
-from tests.test_daemon_fakes import RATE_ID, FakeClock, Medium, make_config
-from tests.test_daemon_service import START, Tap, fill, run_until
 
 
 def can_error(code: int, text: str = "Failed to transmit") -> can.CanOperationError:

@@ -25,8 +25,7 @@ from rtrate.daemon.service import Service
 from rtrate.daemon.signals import Control, installed
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame
-from tests.test_daemon_fakes import RATE_ID, FakeClock, Medium, unique_channel, write_config
-from tests.test_daemon_service import START
+from tests.support.fakes import RATE_ID, START, FakeClock, Medium, unique_channel, write_config
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -12,28 +12,8 @@ from rtrate.daemon.runtime import Cause, LoopTiming
 from rtrate.daemon.service import Service
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame, RateStatus
+from tests.support.fakes import RATE_ID, START, FakeClock, Medium, Tap, fill, make_config, run_until
 from tests.synth import T0, stream
-from tests.test_daemon_fakes import RATE_ID, FakeClock, Medium, make_config
-
-START = T0 - 0.5  # the daemon starts half a second before the sensors
-
-
-class Tap:
-    """Records what the service received and produced, with the fake time of production."""
-
-    def __init__(self, clock: FakeClock | None = None) -> None:
-        self.clock = clock
-        self.received: list[CanFrame] = []
-        self.outputs: list[tuple[CanFrame, bool, Cause, float]] = []
-
-    def on_received(self, frame: CanFrame) -> None:
-        self.received.append(frame)
-
-    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause) -> None:
-        self.outputs.append((frame, sent, cause, self.clock.time() if self.clock else 0.0))
-
-    def frames(self, *causes: Cause) -> list[CanFrame]:
-        return [f for f, _, c, _ in self.outputs if not causes or c in causes]
 
 
 def reference(config, frames: list[CanFrame], start: float = START,  # type: ignore[no-untyped-def]
@@ -50,10 +30,6 @@ def reference(config, frames: list[CanFrame], start: float = START,  # type: ign
 
 def rate_statuses(pipeline: Pipeline, frames: list[CanFrame]) -> list[int]:
     return [pipeline.describe_rate_frame(f.data)[2] for f in frames if f.arbitration_id == RATE_ID]
-
-
-def fill(t: float) -> float:
-    return 150.0 + 400.0 * t
 
 
 def test_live_output_over_a_virtual_bus_equals_the_pipeline_over_the_same_frames(tmp_path: Path) -> None:
@@ -104,14 +80,6 @@ def _scripted(tmp_path: Path, **kwargs):  # type: ignore[no-untyped-def]
     tap = Tap(clock)
     service = Service(config, clock=clock, tap=tap, bus_factory=medium.factory, **kwargs)
     return config, clock, medium, tap, service
-
-
-def run_until(service: Service, clock: FakeClock, wall_s: float, max_steps: int = 100_000) -> None:
-    for _ in range(max_steps):
-        if clock.time() >= wall_s:
-            return
-        service.step()
-    raise AssertionError("the loop did not reach the time")
 
 
 def test_idle_ticks_send_the_keepalives_replay_computes_and_never_before_due_plus_hold_back(

@@ -23,8 +23,8 @@ from rtrate.daemon.runtime import Cause
 from rtrate.daemon.service import Service
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame
+from tests.support.fakes import PD_ID, PI_ID, RATE_ID, write_config
 from tests.synth import stream
-from tests.test_daemon_fakes import PD_ID, PI_ID, RATE_ID, write_config
 
 pytestmark = pytest.mark.vcan
 

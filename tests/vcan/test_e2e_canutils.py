@@ -43,7 +43,7 @@ the daemon hands them to the pipeline (its software id check is skipped for sock
 their timestamps, older than the start, restart the pipeline's output clock.
 
 Pace: inside tools/vcan-vm (software emulation) the daemon cannot keep up with 2,000 sensor
-frames/s, so the log is played SLOWDOWN (default 4) times slower there; see ``_slowdown``.
+frames/s, so the log is played SLOWDOWN (default 8) times slower there; see ``_slowdown``.
 
 The link test takes the interface down and up during a run and checks the candump record:
 valid output before, INVALID_INPUT keep-alives, silence while down, the keep-alives again
@@ -111,18 +111,20 @@ WAIT_S = 60.0
 def _slowdown() -> float:
     """Pace of the sensor log: 1 = real time (1 kHz PI and PD), k = k times slower.
 
-    ``$RTRATE_E2E_SLOWDOWN``; default 1 on a host whose kernel has CAN, 4 inside the
-    tools/vcan-vm VM: under software emulation (qemu TCG) the daemon handles only about
-    1,000 sensor frames/s with a whole CPU (python-can's recv and send dominate; with
-    bench/load_vcan.py at 2,000/s it lost about half), so at real pace its socket queue
-    overflows; at a quarter of the pace it needs about half a CPU and loses none. The log's
-    timestamps are stretched by k and the config's max_skew_s and stale_timeout_s with them,
+    ``$RTRATE_E2E_SLOWDOWN``; default 1 on a host whose kernel has CAN, 8 inside the
+    tools/vcan-vm VM: under software emulation (qemu TCG) the daemon needs about twice the
+    CPU of a bare raw-socket loop per sensor frame (bench/load_vcan.py), so at real pace it
+    falls behind and sheds frames, and this comparison cannot hold. At a quarter of the
+    pace it keeps up on a quiet machine, but not with another CPU-bound process beside the
+    VM; at an eighth it keeps up with one (the margin CI needs on a shared machine). The
+    log's timestamps are stretched by k and the config's max_skew_s, stale_timeout_s and
+    shed_after_s with them,
     so the pipeline sees the same pairing and staleness.
     """
     text = os.environ.get("RTRATE_E2E_SLOWDOWN", "")
     if text:
         return float(text)
-    return 4.0 if os.environ.get("RTRATE_VCAN_VM") == "1" else 1.0
+    return 8.0 if os.environ.get("RTRATE_VCAN_VM") == "1" else 1.0
 
 
 SLOWDOWN = _slowdown()
