@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 from rtrate import __version__
-from rtrate.errors import ConfigError, DbcError, LogFormatError, RtrateError
+from rtrate.errors import ConfigError, DbcError, LogFormatError, RtrateError, UsageError
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -62,6 +62,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DbcError as err:
         print(f"rtrate: DBC error: {err}", file=sys.stderr)
         return EXIT_CONFIG
+    except UsageError as err:
+        print(f"rtrate: usage error: {err}", file=sys.stderr)
+        return EXIT_USAGE
     except LogFormatError as err:
         if err.line_number == 0:  # the file as a whole: missing, unreadable, unknown format
             print(f"rtrate: error: {err}", file=sys.stderr)

@@ -6,7 +6,8 @@
     ├── LogFormatError     a log line cannot be parsed (names the file and line number)
     ├── ScenarioError      a simulator scenario or override is invalid (names the key)
     ├── CalibrationError   a calibration fit is impossible or ill-conditioned
-    └── BusError           the CAN bus cannot be opened or used (wraps the OS / python-can error)
+    ├── BusError           the CAN bus cannot be opened or used (wraps the OS / python-can error)
+    └── UsageError         the command line asks for something unsafe (exit 2), e.g. to overwrite an input
 
 Third-party errors are wrapped with ``raise ... from err``; every message says what was
 wrong, where, and what was expected.
@@ -51,3 +52,7 @@ class CalibrationError(RtrateError):
 
 class BusError(RtrateError):
     """The CAN bus could not be opened or used."""
+
+
+class UsageError(RtrateError):
+    """The command's arguments ask for something it refuses, such as writing over an input."""

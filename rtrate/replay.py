@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections import Counter
 from dataclasses import dataclass, field
@@ -11,7 +12,7 @@ from typing import TextIO
 
 from rtrate.config.args import add_config_argument, config_from_args
 from rtrate.config.model import Config
-from rtrate.errors import LogFormatError
+from rtrate.errors import LogFormatError, UsageError
 from rtrate.logs.files import BadLine, CandumpWriter, DropCount, LogReader
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame, RateStatus
@@ -76,13 +77,19 @@ def replay(
     as the daemon's start did (default: the first frame's timestamp). Raises
     LogFormatError on the first malformed line when ``strict``.
     """
+    _refuse_overwriting(input_path, {"--output": output, "--csv": csv_path})
     pipeline = Pipeline(config)
     sensor_ids = frozenset(
         pipeline.decoder.decoder(q).layout.frame_id for q in pipeline.decoder.quantities
     )
     summary = ReplaySummary(str(input_path), pipeline.estimator.name)
-    writer = CandumpWriter(output) if output else None
-    csv = csv_path.open("w", encoding="ascii", newline="\n") if csv_path else None
+    # outputs go to temporary names beside their final ones, renamed once complete: a run
+    # that fails or is interrupted leaves no half file under the name the user gave
+    out_tmp = _partial(output) if output else None
+    csv_tmp = _partial(csv_path) if csv_path else None
+    writer = CandumpWriter(out_tmp) if out_tmp else None
+    csv = csv_tmp.open("w", encoding="ascii", newline="\n") if csv_tmp else None
+    complete = False
     try:
         if csv:
             csv.write(CSV_HEADER)
@@ -113,11 +120,18 @@ def replay(
                 meter.finish()
             stats = reader.stats
         summary.frames_read = stats.frames + stats.skipped_by_filter
+        complete = True
     finally:
         if writer:
             writer.stop()
         if csv:
             csv.close()
+        for tmp, final in ((out_tmp, output), (csv_tmp, csv_path)):
+            if tmp is not None and final is not None:
+                if complete:
+                    os.replace(tmp, final)
+                else:
+                    tmp.unlink(missing_ok=True)
     counters = pipeline.counters
     summary.sensor_frames = counters.sensor_frames
     summary.accepted = counters.accepted
@@ -172,6 +186,33 @@ class _Progress:
 def progress_stream() -> TextIO | None:
     """stderr when it is a terminal, else None (no progress bar in logs and CI)."""
     return sys.stderr if sys.stderr.isatty() else None
+
+
+def _refuse_overwriting(input_path: Path, outputs: dict[str, Path | None]) -> None:
+    """UsageError (exit 2) if an output is the input (same path, a link to it, a hard link)
+    or two outputs are one file; checked before anything is opened."""
+    seen: dict[str, Path] = {"the input": input_path}
+    for option, path in outputs.items():
+        if path is None:
+            continue
+        for name, other in seen.items():
+            if _same_file(path, other):
+                raise UsageError(f"{option} {path} is {name} ({other}); refusing to overwrite it")
+        seen[option] = path
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist yet: not the same file
+        return False
+
+
+def _partial(path: Path) -> Path:
+    """The temporary name a output is written under until it is complete."""
+    return path.with_name(f".{path.name}.partial-{os.getpid()}")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -181,3 +181,43 @@ def test_frames_of_other_ids_are_skipped_before_the_pipeline(tmp_path: Path) -> 
     summary = replay(noisy, CONFIG, output=out_b)
     assert summary.frames_read == 40 + 5 and summary.sensor_frames == 40
     assert out_a.read_bytes() == out_b.read_bytes()
+
+
+@pytest.mark.parametrize("how", ["same path", "other spelling", "symlink", "hard link", "csv"])
+def test_an_output_that_is_the_input_is_refused_before_anything_is_opened(
+        tmp_path: Path, capsys, how: str) -> None:  # type: ignore[no-untyped-def]
+    log = ramp_log(tmp_path / "in.log")
+    before = digest(log)
+    target = {"same path": log, "other spelling": tmp_path / "." / "in.log",
+              "symlink": tmp_path / "link.log", "hard link": tmp_path / "hard.log",
+              "csv": log}[how]
+    if how == "symlink":
+        target.symlink_to(log)
+    if how == "hard link":
+        target.hardlink_to(log)
+    option = "--csv" if how == "csv" else "--output"
+    assert main(["replay", str(log), option, str(target)]) == 2
+    err = capsys.readouterr().err
+    assert "refusing to overwrite" in err and option in err
+    assert digest(log) == before  # the input is untouched
+
+
+def test_the_two_outputs_may_not_be_one_file(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    log = ramp_log(tmp_path / "in.log")
+    out = tmp_path / "out"
+    assert main(["replay", str(log), "--output", str(out), "--csv", str(out)]) == 2
+    assert "--csv" in capsys.readouterr().err and not out.exists()
+
+
+def test_a_failed_run_leaves_no_half_output_under_the_final_names(tmp_path: Path) -> None:
+    log = ramp_log(tmp_path / "in.log")
+    with log.open("a", encoding="ascii") as f:
+        f.write("this is not a candump line\n")
+    out, csv = tmp_path / "out.log", tmp_path / "out.csv"
+    assert main(["replay", str(log), "--output", str(out), "--csv", str(csv), "--strict"]) \
+        == EXIT_STRICT
+    assert not out.exists() and not csv.exists()
+    assert not list(tmp_path.glob(".*partial*"))  # the temporary files are gone too
+    assert main(["replay", str(log), "--output", str(out), "--csv", str(csv), "--quiet"]) == 0
+    assert out.stat().st_size > 0 and csv.read_text(encoding="ascii").startswith(CSV_HEADER)
+    assert not list(tmp_path.glob(".*partial*"))
