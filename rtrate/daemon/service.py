@@ -254,6 +254,8 @@ class Service:
         except BusFault as fault:
             self._on_fault(fault)
             frame = None
+        if not shed:  # only old error frames: handled, nothing skipped
+            return frame
         self.stats.rx_frames += shed
         self.stats.shed += shed
         self.pipeline.note_shed(self.stats.shed)
@@ -261,7 +263,7 @@ class Service:
                            "the loop fell behind: %d sensor frames older than %.0f ms when read "
                            "were shed (%d so far)", shed, self.config.timing.shed_after_s * 1e3,
                            self.stats.shed)
-        if shed and last_t > self._ref_t:
+        if last_t > self._ref_t:
             self._ref_t = last_t
             now = self.clock.time()
             for past in self._pipeline_call(lambda p: p.advance(last_t)):
