@@ -223,18 +223,14 @@ class LiveBus:
         self._stalled_since: float | None = None
         self._closed = False
         self.healthy = False  # a frame went through since open
-        # python-can binds the socket before it installs the kernel filters, so frames of
-        # other ids can be queued right after opening: ids are checked until the queue is
-        # first found empty (a receive timeout); after that only the filters' frames come
-        self._filters_settled = False
         sock = getattr(bus, "socket", None)
         self._raw = (RawCanSocket(sock, settings.channel)
                      if settings.kernel_filtered and isinstance(sock, socket.socket) else None)
-
-    @property
-    def lean(self) -> bool:
-        """True when frames go through the lean socket path (SocketCAN)."""
-        return self._raw is not None
+        # Ids are checked in software where nothing filters them (the virtual bus) and, on
+        # SocketCAN, until the queue is first found empty: python-can binds the socket
+        # before it installs the kernel filters, so frames of other ids can be queued right
+        # after opening; after a receive timeout only the filters' frames can come.
+        self._check_ids = True
 
     @property
     def kernel_drops(self) -> int:
@@ -248,13 +244,11 @@ class LiveBus:
     def recv(self, timeout_s: float) -> CanFrame | None:
         """The next wanted frame (or error frame), or None when ``timeout_s`` passed."""
         try:
-            raw = self._raw
-            frame = raw.read(timeout_s) if raw is not None else self._bus_recv(timeout_s)
-            if frame is not None and not (self._filters_settled and raw is not None) \
-                    and not self._wanted(frame):
+            frame = self._read(timeout_s)
+            if frame is None:
+                self._queue_was_empty()
+            elif self._check_ids and not self._wanted(frame):
                 frame = self._recv_wanted(timeout_s)
-            elif frame is None:
-                self._filters_settled = True
         except Exception as err:  # every receive failure goes to the main loop, classified
             raise BusFault.from_error(err, "recv", self.settings.channel) from err
         if frame is not None:
@@ -264,11 +258,9 @@ class LiveBus:
     def recv_queued(self) -> CanFrame | None:
         """The next wanted frame if one is queued, else None (never waits)."""
         try:
-            raw = self._raw
             while True:
-                frame = raw.read_queued() if raw is not None else self._bus_recv(0.0)
-                if frame is None or (self._filters_settled and raw is not None) \
-                        or self._wanted(frame):
+                frame = self._raw.read_queued() if self._raw is not None else self._bus_recv(0.0)
+                if frame is None or not self._check_ids or self._wanted(frame):
                     return frame
         except Exception as err:
             raise BusFault.from_error(err, "recv", self.settings.channel) from err
@@ -276,15 +268,20 @@ class LiveBus:
     def _recv_wanted(self, timeout_s: float) -> CanFrame | None:
         """After a dropped frame: the next wanted one within what is left of the timeout."""
         deadline = self._monotonic() + timeout_s
-        raw = self._raw
         while True:
-            left = max(0.0, deadline - self._monotonic())
-            frame = raw.read(left) if raw is not None else self._bus_recv(left)
+            frame = self._read(max(0.0, deadline - self._monotonic()))
             if frame is None:
-                self._filters_settled = True
+                self._queue_was_empty()
                 return None
             if self._wanted(frame):
                 return frame
+
+    def _read(self, timeout_s: float) -> CanFrame | None:
+        return self._raw.read(timeout_s) if self._raw is not None else self._bus_recv(timeout_s)
+
+    def _queue_was_empty(self) -> None:
+        if self._raw is not None:  # behind kernel filters from now on
+            self._check_ids = False
 
     def _bus_recv(self, timeout_s: float) -> CanFrame | None:
         msg = self._bus.recv(timeout_s)
