@@ -97,3 +97,69 @@ def test_skipping_tick_inside_the_quiet_window_changes_nothing(moves: list[tuple
             every.note_pair(t)
             skipping.note_pair(t)
     assert every.advance(t + 1.0) == skipping.advance(t + 1.0)
+
+
+EPOCH_US = 1_700_000_000_000_000  # 2023-11-14, as a SocketCAN or candump stamp
+
+
+def stamp(t_us: int) -> float:
+    """The float a log's 6-decimal stamp of ``t_us`` microseconds parses to."""
+    return float(f"{t_us // 1_000_000}.{t_us % 1_000_000:06d}")
+
+
+def test_diag_and_idle_keepalives_do_not_drift_on_epoch_timestamps() -> None:
+    """DIAG at t0 + n·period, keep-alives at t_idle + k·period: no sum of periods (which
+    loses 3.4 ms an hour at 1.7e9 s)."""
+    clock = OutputClock(TIMING)
+    due = clock.start(stamp(EPOCH_US)) + clock.advance(stamp(EPOCH_US + 3_600_000_000))
+    diag = [d.t_s for d in due if d.kind is DIAG]
+    keepalives = [d.t_s for d in due if d.kind is KEEPALIVE]
+    assert diag == [stamp(EPOCH_US + n * 100_000) for n in range(1, 36_001)]
+    assert keepalives == [stamp(EPOCH_US + k * 10_000) for k in range(360_001)]
+
+
+def test_keepalives_after_the_inputs_went_stale_stay_on_their_grid() -> None:
+    clock = OutputClock(TIMING)
+    clock.start(stamp(EPOCH_US))
+    clock.tick(stamp(EPOCH_US + 1_234))
+    clock.note_pair(stamp(EPOCH_US + 1_234))
+    due = clock.advance(stamp(EPOCH_US + 600_000_000))  # ten minutes idle
+    keepalives = [d.t_s for d in due if d.kind is KEEPALIVE]
+    stale_us = EPOCH_US + 1_234 + 5_000
+    assert keepalives == [stamp(stale_us + k * 10_000) for k in range(len(keepalives))]
+    assert keepalives[-1] == stamp(stale_us + 59_999 * 10_000)
+
+
+def schedule(offset_us: int, frames: list[tuple[int, bool]], end_us: int) -> list[tuple[str, int]]:
+    """(kind, µs from the log's zero) of what is due over frames at µs ``offset_us + t``."""
+    clock = OutputClock(TIMING)
+    out: list[Due] = []
+    for t_us, paired in frames:
+        t = stamp(offset_us + t_us)
+        out.extend(clock.tick(t))
+        if paired:
+            clock.note_pair(t)
+    out.extend(clock.advance(stamp(offset_us + end_us)))
+    return [(d.kind.value, round(d.t_s * 1e6) - offset_us) for d in out]
+
+
+def test_frames_due_at_one_instant_come_out_keepalive_first_in_any_stamp_format() -> None:
+    # pairs until 45 ms: stale at 50 ms, keep-alives at 60, 70, ... 100 ms, where DIAG is due
+    frames = [(k * 1_000, k > 0) for k in range(46)]
+    relative = schedule(0, frames, 200_000)
+    assert relative[relative.index(("reset", 50_000)):][:8] == [
+        ("reset", 50_000), ("keepalive", 50_000), ("keepalive", 60_000), ("keepalive", 70_000),
+        ("keepalive", 80_000), ("keepalive", 90_000), ("keepalive", 100_000), ("diag", 100_000)]
+    assert schedule(EPOCH_US, frames, 200_000) == relative
+
+
+@settings(derandomize=True, database=None, deadline=None, max_examples=200)
+@given(st.lists(st.tuples(st.integers(0, 30_000), st.booleans()), max_size=120))
+def test_absolute_and_relative_stamps_give_the_same_schedule(moves: list[tuple[int, bool]]) -> None:
+    """A log with absolute stamps (candump) and the same log relative to its start (.asc):
+    the same periodic frames at the same microseconds, in the same order."""
+    t, frames = 0, []
+    for dt_us, paired in moves:
+        t += dt_us
+        frames.append((t, paired))
+    assert schedule(EPOCH_US, frames, t + 500_000) == schedule(0, frames, t + 500_000)

@@ -1,16 +1,36 @@
 """The pipeline's output clock: when keep-alives, RTRATE_DIAG periods and restarts are due.
 
-Time is the frames' timestamps (and ``advance(t)`` from the daemon between frames)::
+Time is the frames' timestamps (and ``advance(t)`` from the daemon between frames). The
+schedule is kept in whole microseconds, the resolution of every log rtrate reads or
+writes (candump -L prints 6 decimals; rtrate.logs rounds python-can's formats to 1 µs):
+with t0 the start, t_pair the last valid pair's PD timestamp, µ(t) = round(t · 10⁶)::
 
-    keep-alive due  = t_last_pair + stale_timeout   while pairs flow
-                    = t_next_keepalive              otherwise (every keepalive_period)
-    DIAG due        = t_start + k · diag_period
+    DIAG due        = t0 + n · diag_period                      n = 1, 2, …
+    keep-alive due  = µ(t_pair) + stale_timeout                  while pairs flow
+                    = t_idle + k · keepalive_period              otherwise, k = 0, 1, …
+                      (t_idle: t0, or the instant the inputs went stale)
     restart         when t − t_last > timestamp_jump, or t < t_last − max_skew
+
+Each due time is computed from its anchor and an integer count, never by adding periods
+up: at epoch timestamps (1.7e9 s, a float step of 0.24 µs) 36,000 additions of 0.1 s lose
+3.4 ms an hour. Every due time is the float nearest to a whole microsecond, which is the
+float a log's ``1700000000.100000`` parses to, so "due at the same instant as a frame" or
+"two frames due at one instant" is decided on the same integers whether the log's stamps
+are absolute (candump) or relative to its start (.asc).
+
+Frames due at one instant come out in this fixed order: the inputs' RESET (when they went
+stale then), the BRAKE_RATE keep-alive, the RTRATE_DIAG pages 0 to 4; the periodic frames
+due at a received frame's timestamp come before that frame's own estimate (the pipeline
+ticks the clock before it decodes the frame).
 
 :class:`OutputClock` says what is due, in order, as :class:`Due` values; the pipeline
 renders them into frames and forgets its inputs on a ``RESET``. Nothing is due for a
 frame with ``last_t <= t < quiet_until``: a caller may skip :meth:`OutputClock.tick` for
 it and set ``last_t = t``, which is all that tick would change but for the window.
+``advance`` does not move ``last_t``: only frames (and the start) do, so the first frame
+after a silence longer than ``timestamp_jump_s`` restarts the clock even where the daemon's
+idle ticks kept the keep-alives going through it (replay reproduces those ticks:
+:meth:`rtrate.pipeline.pipeline.Pipeline.idle_frames`).
 """
 
 from __future__ import annotations
@@ -44,26 +64,46 @@ class Due(NamedTuple):
 
 _NOTHING: tuple[Due, ...] = ()
 _RESET, _KEEPALIVE, _DIAG = DueKind.RESET, DueKind.KEEPALIVE, DueKind.DIAG
+_US = 1e6  # the schedule's grid: whole microseconds
+_ONE_US = 1e-6
+
+
+def micros(t_s: float) -> int:
+    """``t_s`` as whole microseconds, the nearest one (the schedule's grid)."""
+    return round(t_s * _US)
+
+
+def grid_s(t_us: int) -> float:
+    """The float nearest to ``t_us`` microseconds (what a log's 6-decimal stamp parses to)."""
+    return t_us / _US
 
 
 class OutputClock:
     """Schedules the periodic output frames of a pipeline; see the module docstring."""
 
-    __slots__ = ("_diag_s", "_idle_status", "_jump_bound", "_jump_s", "_keepalive_s", "_last_pair_t",
-                 "_max_skew_s", "_next_diag_t", "_next_keepalive_t", "_stale_s", "_started",
+    __slots__ = ("_diag_n", "_diag_us", "_idle_k", "_idle_status", "_idle_us", "_jump_bound",
+                 "_jump_s", "_keepalive_us", "_last_pair_t", "_max_skew_s", "_next_diag_t",
+                 "_next_keepalive_t", "_stale_quiet_s", "_stale_us", "_start_us", "_started",
                  "_t_limit", "last_t", "quiet_until")
 
     def __init__(self, timing: TimingConfig) -> None:
-        """Take the periods from ``timing``; the clocks start with the first frame."""
-        self._stale_s = timing.stale_timeout_s
-        self._keepalive_s = timing.keepalive_period_s
-        self._diag_s = timing.diag_period_s
+        """Take the periods from ``timing`` (to the microsecond); the clocks start with the first frame."""
+        self._stale_us = max(1, micros(timing.stale_timeout_s))
+        self._keepalive_us = max(1, micros(timing.keepalive_period_s))
+        self._diag_us = max(1, micros(timing.diag_period_s))
+        # note_pair's quiet window ends 1 µs before the keep-alive it makes due: never after it,
+        # whatever the rounding of µ(t_pair), and a frame in that last microsecond only ticks
+        self._stale_quiet_s = grid_s(self._stale_us) - _ONE_US
         self._jump_s = timing.timestamp_jump_s
         self._max_skew_s = timing.max_skew_s
         self._started = False
         self.last_t = 0.0  # the latest frame's timestamp (or the start's)
         self._last_pair_t: float | None = None  # None: no valid pair since start/reset
-        self._next_keepalive_t = 0.0
+        self._start_us = 0  # t0, the DIAG schedule's anchor
+        self._diag_n = 1  # the next DIAG is t0 + n · diag_period
+        self._idle_us = 0  # t_idle, the idle keep-alives' anchor
+        self._idle_k = 0  # the next idle keep-alive is t_idle + k · keepalive_period
+        self._next_keepalive_t = 0.0  # both next times as floats, kept with their counts
         self._next_diag_t = 0.0
         # Frames with last_t <= t < quiet_until need no clock work: quiet_until is the earliest
         # periodic output and at most _jump_bound, below which t - last_t <= timestamp_jump_s.
@@ -73,14 +113,23 @@ class OutputClock:
         self._idle_status = RateStatus.INITIALISING  # keep-alive status while no pairs flow
 
     # -- what is due ------------------------------------------------------------------
+    @property
+    def start_s(self) -> float:
+        """t0, the instant the clocks (re)started on, to the microsecond; -inf before the start."""
+        return grid_s(self._start_us) if self._started else -math.inf
+
     def start(self, t_s: float) -> list[Due]:
-        """Start the clocks at ``t_s`` (the daemon's start, or the first frame in replay)."""
+        """Start the clocks at ``t_s`` to the microsecond (the daemon's start, or replay's first frame)."""
+        start_us = micros(t_s)
+        t0 = grid_s(start_us)
         self._started = True
-        self.last_t = t_s
+        self.last_t = t0
         self._last_pair_t = None
-        self._next_keepalive_t = t_s
-        self._next_diag_t = t_s + self._diag_s
-        return self.advance(t_s)
+        self._start_us = start_us
+        self._diag_n = 1
+        self._next_diag_t = grid_s(start_us + self._diag_us)
+        self._set_idle(start_us)
+        return self.advance(t0)
 
     def advance(self, t_s: float) -> list[Due]:
         """What is due up to ``t_s``, in order: keep-alives (after a RESET when stale), DIAG."""
@@ -89,15 +138,19 @@ class OutputClock:
         out: list[Due] = []
         while True:
             keepalive_due = self._keepalive_due()
-            due = min(keepalive_due, self._next_diag_t)
-            if due > t_s:
-                self._set_bounds(due)
-                return out
-            if keepalive_due <= self._next_diag_t:
-                self._keepalive(keepalive_due, out)
+            diag_due = self._next_diag_t
+            if keepalive_due <= diag_due:  # at one instant: the keep-alive first
+                if keepalive_due > t_s:
+                    self._set_bounds(keepalive_due)
+                    return out
+                self._keepalive(out)
             else:
-                out.append(Due(_DIAG, self._next_diag_t, inputs_stale=self._last_pair_t is None))
-                self._next_diag_t += self._diag_s
+                if diag_due > t_s:
+                    self._set_bounds(diag_due)
+                    return out
+                out.append(Due(_DIAG, diag_due, inputs_stale=self._last_pair_t is None))
+                self._diag_n += 1
+                self._next_diag_t = grid_s(self._start_us + self._diag_n * self._diag_us)
 
     def next_due_s(self) -> float:
         """Time of the next periodic frame (keep-alive or RTRATE_DIAG page); -inf before start."""
@@ -125,7 +178,7 @@ class OutputClock:
     def note_pair(self, t_s: float) -> None:
         """Inputs are fresh at ``t_s``: the next keep-alive is due when they go stale."""
         self._last_pair_t = t_s
-        due = t_s + self._stale_s
+        due = t_s + self._stale_quiet_s  # at most the keep-alive's due time (see __init__)
         limit = self._t_limit
         self.quiet_until = due if due < limit else limit  # noqa: FURB136 (min(): 0.4 µs, this 0.05)
 
@@ -139,23 +192,35 @@ class OutputClock:
         self._t_limit = min(self._next_diag_t, self._jump_bound)
         self.quiet_until = min(due, self._jump_bound)
 
+    def _set_idle(self, anchor_us: int) -> None:
+        """Idle keep-alives from ``anchor_us`` on: t_idle + k · keepalive_period, k = 0, 1, …"""
+        self._idle_us = anchor_us
+        self._idle_k = 0
+        self._next_keepalive_t = grid_s(anchor_us)
+
     def _keepalive_due(self) -> float:
-        if self._last_pair_t is not None:
+        t_pair = self._last_pair_t
+        if t_pair is not None:
             # Pairs are flowing: the next keep-alive is due when they go stale.
-            return self._last_pair_t + self._stale_s
+            return grid_s(micros(t_pair) + self._stale_us)
         return self._next_keepalive_t
 
-    def _keepalive(self, t_s: float, out: list[Due]) -> None:
-        if self._last_pair_t is not None:
+    def _keepalive(self, out: list[Due]) -> None:
+        """The keep-alive due now (``_keepalive_due``), after a RESET if the inputs just went stale."""
+        t_pair = self._last_pair_t
+        if t_pair is not None:
             # Inputs went stale: forget state so that nothing old is ever reused.
-            out.append(Due(_RESET, t_s))
+            stale_us = micros(t_pair) + self._stale_us
+            out.append(Due(_RESET, grid_s(stale_us)))
             self._last_pair_t = None
             self._idle_status = RateStatus.INVALID_INPUT
-        self._next_keepalive_t = t_s + self._keepalive_s
-        out.append(Due(_KEEPALIVE, t_s, self._idle_status))
+            self._set_idle(stale_us)
+        out.append(Due(_KEEPALIVE, self._next_keepalive_t, self._idle_status))
+        self._idle_k += 1
+        self._next_keepalive_t = grid_s(self._idle_us + self._idle_k * self._keepalive_us)
 
     def _restart(self, t_s: float) -> list[Due]:
         """Time jumped (log concatenation, clock step): restart cleanly from ``t_s``."""
-        out = [Due(_RESET, t_s)] if self._last_pair_t is not None else []
+        out = [Due(_RESET, grid_s(micros(t_s)))] if self._last_pair_t is not None else []
         self._idle_status = RateStatus.INITIALISING
         return out + self.start(t_s)
