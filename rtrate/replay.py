@@ -79,6 +79,8 @@ def replay(
     """
     _refuse_overwriting(input_path, {"--output": output, "--csv": csv_path})
     pipeline = Pipeline(config)
+    clock = pipeline.clock
+    jump_s = config.timing.timestamp_jump_s
     sensor_ids = frozenset(
         pipeline.decoder.decoder(q).layout.frame_id for q in pipeline.decoder.quantities
     )
@@ -99,6 +101,10 @@ def replay(
                 _write(pipeline.start(start_s), writer, csv, pipeline, summary)
             for n, item in enumerate(reader):
                 if isinstance(item, CanFrame):
+                    if item.timestamp_s - clock.last_t > jump_s:
+                        # a silence: the daemon's idle ticks keep sending through it
+                        for idle in pipeline.idle_frames(item.timestamp_s):
+                            _write(idle, writer, csv, pipeline, summary)
                     out = pipeline.process(item)
                 elif isinstance(item, BadLine):
                     summary.bad_lines += 1
@@ -140,6 +146,8 @@ def replay(
         rejections["implausible_p_i"] = counters.implausible
     if counters.unpaired:
         rejections["unpaired_pd"] = counters.unpaired
+    if counters.bad_timestamps:
+        rejections["bad_timestamp"] = counters.bad_timestamps
     summary.rejections = dict(rejections)
     summary.outputs_by_status = {
         s.name: pipeline.outputs_by_status[s] for s in RateStatus if pipeline.outputs_by_status[s]

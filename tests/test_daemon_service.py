@@ -297,3 +297,35 @@ def test_keepalives_keep_their_period_idle_and_under_a_flood_of_error_frames(
     gaps = [b - a for (a, _), (b, _) in itertools.pairwise(sent)]
     assert max(gaps) <= 0.012 + 1e-4  # the period, at most the hold-back (2 ms) late
     assert service.stats.error_frames == 500
+
+
+def test_through_a_silence_longer_than_the_jump_limit_replay_sends_what_the_daemon_sent(
+        tmp_path: Path) -> None:
+    """The daemon's idle ticks keep the keep-alives and DIAG pages going through a 3 s silence
+    of the sensors (timestamp_jump_s is 1 s); `rtrate replay --start` of what it received
+    gives the same frames, and both restart the output clock on the first frame after it."""
+    from rtrate.logs.files import LogReader
+    from rtrate.replay import replay
+    from tests.synth import write_candump
+
+    config, clock, medium, tap, service = _scripted(tmp_path)
+    frames = stream(3.06, lambda t: 200.0, lambda t: 1.0, skip=lambda t: 0.030 <= t < 3.030)
+    medium.deliver(frames)
+    service.start()
+    run_until(service, clock, T0 + 3.1)
+    live = [(f.timestamp_s, f.arbitration_id, f.data) for f in tap.frames(Cause.START, Cause.FRAME, Cause.TICK)]
+    out = tmp_path / "replay.log"
+    replay(write_candump(tap.received, tmp_path / "received.log"), config, output=out,
+           start_s=START)  # the start the daemon logged
+    with LogReader(out) as reader:
+        replayed = [(f.timestamp_s, f.arbitration_id, f.data) for f in reader if isinstance(f, CanFrame)]
+    silent = [f for f in live if T0 + 0.035 < f[0] < T0 + 3.0]
+    assert len(silent) > 250 + 100  # every 10 ms a keep-alive, every 100 ms five DIAG pages
+    assert replayed == live[:len(replayed)]
+    assert live[len(replayed):] and all(  # after the last input only idle ticks' frames
+        f[0] > frames[-1].timestamp_s for f in live[len(replayed):])
+    after = [(round(t - T0, 4), service.pipeline.describe_rate_frame(data)[2])
+             for t, ident, data in live if ident == RATE_ID and T0 + 3.0 < t < T0 + 3.032]
+    # keep-alives on to the frame that ends the silence, which restarts the output clock
+    assert after[:4] == [(3.0044, RateStatus.INVALID_INPUT), (3.0144, RateStatus.INVALID_INPUT),
+                         (3.0244, RateStatus.INVALID_INPUT), (3.03, RateStatus.INITIALISING)]

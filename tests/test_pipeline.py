@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cantools
@@ -172,3 +173,13 @@ def test_bad_mapping_in_config_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as info:
         Pipeline(config)
     assert info.value.key_path == "can.inputs.p_d" and "PD_Presure" in str(info.value)
+
+
+def test_a_frame_without_a_finite_timestamp_is_dropped_and_counted() -> None:
+    """No time to act on: nothing due, nothing decoded (the clock would otherwise loop or raise)."""
+    frames = stream(0.02, lambda t: 200.0, lambda t: 1.0)
+    bad = [f._replace(timestamp_s=t) for f, t in zip(frames[:3], (math.nan, math.inf, -math.inf))]
+    pipeline, out = run(bad[:1] + frames[:10] + bad[1:] + frames[10:])
+    _, clean = run(frames)
+    assert out == clean
+    assert pipeline.counters.bad_timestamps == 3

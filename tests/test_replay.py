@@ -221,3 +221,50 @@ def test_a_failed_run_leaves_no_half_output_under_the_final_names(tmp_path: Path
     assert main(["replay", str(log), "--output", str(out), "--csv", str(csv), "--quiet"]) == 0
     assert out.stat().st_size > 0 and csv.read_text(encoding="ascii").startswith(CSV_HEADER)
     assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_replay_sends_keepalives_and_diag_through_a_silence_longer_than_the_jump_limit(
+        tmp_path: Path) -> None:
+    """As the daemon's idle ticks do: INVALID_INPUT every 10 ms and DIAG every 100 ms on their
+    grids until the hold-back before the frame that ends the silence; that frame restarts."""
+    frames = stream(2.56, lambda t: 200.0, lambda t: 1.0, skip=lambda t: 0.030 <= t < 2.530)
+    out, csv = tmp_path / "out.log", tmp_path / "out.csv"
+    replay(write_candump(frames, tmp_path / "in.log"), CONFIG, output=out, csv_path=csv)
+    rows = [r.split(",") for r in csv.read_text().splitlines()[1:]]
+    invalid = [round(float(r[0]) - T0, 6) for r in rows if r[-1] == "INVALID_INPUT"]
+    # the last pair at 29.4 ms, stale 5 ms later; the last keep-alive before 2.530 − 0.002 s
+    assert invalid == [round(0.0344 + 0.01 * k, 6) for k in range(250)]
+    diag = sorted({round(float(line[1:18]) - T0, 6) for line in out.read_text().splitlines()
+                   if "18FF6190#" in line})
+    assert diag == [round(0.1 * n, 6) for n in range(1, 26)]
+    after = [(round(float(r[0]) - T0, 6), r[-1]) for r in rows if float(r[0]) >= T0 + 2.53]
+    assert after[0] == (2.53, "INITIALISING") and after[1][1] == "VALID"
+
+
+def test_a_long_silence_is_handed_out_a_second_at_a_time() -> None:
+    import itertools
+
+    pipeline = Pipeline(CONFIG)
+    pipeline.start(T0)
+    chunks = pipeline.idle_frames(T0 + 600.0)
+    first = list(itertools.islice(chunks, 3))  # lazily: the ten minutes are not computed up front
+    # a second of schedule (both ends included): 101 keep-alives and 10 × 5 DIAG pages each
+    assert [len(c) for c in first] == [151, 151, 151]
+    # at 3 s the keep-alive, then the five DIAG pages (the fixed order at one instant)
+    assert [(round(f.timestamp_s - T0, 6), f.arbitration_id) for f in first[2][-9:]] == (
+        [(3.0, 0x0CFF6090)] + [(3.0, 0x18FF6190)] * 5 + [(3.01, 0x0CFF6090), (3.02, 0x0CFF6090),
+                                                         (3.03, 0x0CFF6090)])
+    sizes = [len(c) for c in chunks]
+    assert max(sizes) <= 156  # 101 keep-alives and at most 11 DIAG periods
+    # keep-alives at 0.01 .. 599.99 s, DIAG at 0.1 .. 599.9 s: before 600 s − max_skew
+    assert sum(sizes) == 59_999 + 5_999 * 5 - 3 * 151
+    assert list(pipeline.idle_frames(T0 + 600.0)) == []  # now only a frame restarts it
+
+
+def test_a_minute_of_silence_costs_the_frames_the_daemon_would_send(tmp_path: Path) -> None:
+    frames = stream(0.03, lambda t: 200.0, lambda t: 1.0)
+    frames += [f._replace(timestamp_s=round(f.timestamp_s + 60.0, 6)) for f in stream(0.03, lambda t: 200.0, lambda t: 1.0)]
+    summary = replay(write_candump(frames, tmp_path / "in.log"), CONFIG)
+    # keep-alives at 34.4 ms + k · 10 ms and DIAG at n · 100 ms, before 60 s − max_skew
+    assert summary.outputs_by_status["INVALID_INPUT"] == 5997
+    assert summary.diag_frames == 599 * 5

@@ -145,7 +145,7 @@ class Service:
         log.info("running on %s channel %s; inputs %s (%s filters); output clock started at "
                  "%.6f; watchdog %s", s.interface, s.channel,
                  ", ".join(f"0x{i:X}" for i, _ in s.sensor_ids),
-                 "kernel" if s.kernel_filtered else "software", now,
+                 "kernel" if s.kernel_filtered else "software", self.pipeline.clock.start_s,
                  f"ping every {self._watchdog_period:.2f} s" if self._watchdog_period else "off")
 
     def step(self) -> None:

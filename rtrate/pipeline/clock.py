@@ -114,6 +114,11 @@ class OutputClock:
 
     # -- what is due ------------------------------------------------------------------
     @property
+    def started(self) -> bool:
+        """True once :meth:`start` ran (by a call, or with the first frame)."""
+        return self._started
+
+    @property
     def start_s(self) -> float:
         """t0, the instant the clocks (re)started on, to the microsecond; -inf before the start."""
         return grid_s(self._start_us) if self._started else -math.inf

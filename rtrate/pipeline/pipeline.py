@@ -18,8 +18,9 @@ inputs and outputs at start-up.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 
 from rtrate.config.model import Config
@@ -34,7 +35,7 @@ from rtrate.estimators.base import (
 from rtrate.matrix.diag import DiagEncoder, DiagSnapshot
 from rtrate.matrix.encode import BrakeRateEncoder
 from rtrate.matrix.layout import load_dbc
-from rtrate.pipeline.clock import Due, DueKind, OutputClock
+from rtrate.pipeline.clock import Due, DueKind, OutputClock, grid_s, micros
 from rtrate.pipeline.pairing import Pairer
 from rtrate.pipeline.setup import frame_decoder, output_layout
 from rtrate.values import (
@@ -60,6 +61,10 @@ _P_I, _P_D, _THETA_I = Quantity.P_I, Quantity.P_D, Quantity.THETA_I
 _RESET, _KEEPALIVE = DueKind.RESET, DueKind.KEEPALIVE
 _KPA = 1e-3
 _ZERO_C_K = 273.15
+_isfinite = math.isfinite
+# idle_frames hands out what a silence owes in lists of at most this much schedule time
+# (about 150 frames a second at the default periods), so an hour of it never sits in memory
+IDLE_CHUNK_S = 1.0
 _new_tuple = tuple.__new__  # CanFrame(...) without its keyword defaults: 0.21 µs, not 0.66
 
 
@@ -72,6 +77,7 @@ class PipelineCounters:
     accepted: int = 0
     unpaired: int = 0
     implausible: int = 0
+    bad_timestamps: int = 0  # frames with a timestamp that is no finite number: dropped
     resets: int = 0
     bus_errors: int = 0
     tx_dropped: int = 0
@@ -141,8 +147,11 @@ class Pipeline:
         if clock.last_t <= t < clock.quiet_until:  # nothing due (clock.py); no call: −0.1 µs, 4 %
             clock.last_t = t
             out: list[CanFrame] = []
-        else:
+        elif _isfinite(t):
             out = self._render(self._tick(t))
+        else:  # no time to act on: nothing is due, nothing decoded (only here: NaN and ±inf fail above)
+            self._counters.bad_timestamps += 1
+            return []
         if not (error_frame or remote_frame or fd_frame):
             quantity = (self._ext_inputs if extended else self._std_inputs).get(ident)
             if quantity is _P_D:
@@ -180,6 +189,29 @@ class Pipeline:
     def advance(self, t_s: float) -> list[CanFrame]:
         """The periodic frames due up to ``t_s``: keep-alives and RTRATE_DIAG."""
         return self._render(self.clock.advance(t_s))
+
+    def idle_frames(self, t_s: float) -> Iterator[list[CanFrame]]:
+        """What the live daemon sends through a silence that a frame stamped ``t_s`` ends.
+
+        Only for a silence longer than ``timing.timestamp_jump_s`` after the last frame
+        (shorter ones are :meth:`process`'s: its tick emits what is due up to the frame).
+        The daemon's idle ticks go on through any silence, each emitting the periodic frames
+        due up to its receive clock held back by ``max_skew_s``; the one due at or after
+        ``t_s − max_skew_s`` would tick after the frame arrived, and there is none: the
+        frame restarts the output clock (:class:`~rtrate.pipeline.clock.OutputClock`, a gap
+        beyond the jump limit). So this is every keep-alive and RTRATE_DIAG page due before
+        ``t_s − max_skew_s``, in lists of at most ``IDLE_CHUNK_S`` of schedule time: the
+        work and memory of an hour's silence are those of its frames, one list at a time.
+        Replay calls it before :meth:`process` for such a frame; the daemon never needs to.
+        """
+        clock = self.clock
+        timing = self.config.timing
+        if not (clock.started and _isfinite(t_s) and t_s - clock.last_t > timing.timestamp_jump_s):
+            return
+        # due < t − max_skew on the microsecond grid: due <= that minus one microsecond
+        limit = grid_s(micros(t_s) - micros(timing.max_skew_s) - 1)
+        while (due := clock.next_due_s()) <= limit:
+            yield self._render(clock.advance(min(limit, due + IDLE_CHUNK_S)))
 
     def _publish(self, pair: MeasurementValues) -> CanFrame:
         """The BRAKE_RATE frame of one paired measurement's estimate.
