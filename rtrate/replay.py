@@ -49,9 +49,9 @@ class ReplaySummary:
             lines.append(f"  kernel drops       {self.dropped_by_kernel} (DROPCOUNT lines)")
         if self.rejections:
             lines.append("  rejections")
-            lines += [f"    {k:<18} {v}" for k, v in sorted(self.rejections.items())]
+            lines += [f"    {k:<20} {v}" for k, v in sorted(self.rejections.items())]
         lines.append("  BRAKE_RATE outputs")
-        lines += [f"    {k:<18} {v}" for k, v in self.outputs_by_status.items()]
+        lines += [f"    {k:<20} {v}" for k, v in self.outputs_by_status.items()]
         lines.append(f"  RTRATE_DIAG        {self.diag_frames}")
         for report in self.bad_line_reports:
             lines.append(f"  bad line: {report}")

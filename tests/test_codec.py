@@ -191,6 +191,40 @@ def test_j1939_raw_values_8_bit_and_dbc_range(tmp_path: Path, raw: int, verdict:
         assert result.sample.value == raw * 4e3
 
 
+@pytest.mark.parametrize("e2e", [True, False])  # the compiled path, and the general one alone
+def test_a_value_beyond_the_sensor_range_is_its_own_verdict_to_the_bit(db: Database, e2e: bool) -> None:
+    """PD_Pressure is 1 Pa per bit, raw 32000 = 0 Pa: a ±5.25 kPa sensor range keeps
+    raw 26750..37250; J1939 values keep their verdicts (the DBC range: the 8-bit test below)."""
+    decoder = SensorDecoder(Quantity.P_D, compile_message(db, "PD_SENSOR"), "PD_Pressure",
+                            "PD_Counter", "PD_CRC", e2e, PD_DATA_ID, (-5250.0, 5250.0))
+    raws = [26749, 26750, 32000, 37250, 37251, 64255, 0xFB00, 0xFE00]
+    verdicts = [decoder.decode(pd_frame(raw, k)).verdict for k, raw in enumerate(raws)]
+    assert verdicts == [Verdict.BEYOND_SENSOR_RANGE, Verdict.VALID, Verdict.VALID, Verdict.VALID,
+                        Verdict.BEYOND_SENSOR_RANGE, Verdict.BEYOND_SENSOR_RANGE,
+                        Verdict.RESERVED, Verdict.ERROR_INDICATOR]
+    assert Verdict.BEYOND_SENSOR_RANGE.is_rejection
+    assert decoder.decode_value(pd_frame(37250, 8)) == 5250.0
+
+
+def test_a_sensor_range_that_is_no_range_is_refused(db: Database) -> None:
+    with pytest.raises(ValueError, match="sensor range"):
+        SensorDecoder(Quantity.P_D, compile_message(db, "PD_SENSOR"), "PD_Pressure",
+                      "PD_Counter", "PD_CRC", True, PD_DATA_ID, (10.0, -10.0))
+
+
+def test_a_sensor_range_applies_to_a_scale_going_down(tmp_path: Path) -> None:
+    layout = compile_message(write_dbc(tmp_path, EIGHT_BIT.replace("(4,0) [100|900]",
+                                                                   "(-4,1000) [100|900]")), "P8")
+    decoder = SensorDecoder(Quantity.P_I, layout, "P8_Pressure", None, None, False, 0,
+                            (500e3, 700e3))
+    # value = 1000 − 4·raw kPa: 700..500 kPa is raw 75..125; the DBC's [100|900] raw 25..225
+    for raw, verdict in ((24, Verdict.OUT_OF_RANGE), (74, Verdict.BEYOND_SENSOR_RANGE),
+                         (75, Verdict.VALID), (125, Verdict.VALID),
+                         (126, Verdict.BEYOND_SENSOR_RANGE), (226, Verdict.OUT_OF_RANGE)):
+        result = decoder.decode(CanFrame(0.0, PD_ID, bytes([0, raw, 0, 0, 0, 0, 0, 0])))
+        assert result.verdict is verdict, raw
+
+
 def test_crc_error_does_not_advance_the_counter_but_an_na_value_does(db: Database) -> None:
     decoder = pd_decoder(db)
     verdicts = [decoder.decode(f).verdict for f in (

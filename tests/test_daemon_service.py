@@ -329,3 +329,44 @@ def test_through_a_silence_longer_than_the_jump_limit_replay_sends_what_the_daem
     # keep-alives on to the frame that ends the silence, which restarts the output clock
     assert after[:4] == [(3.0044, RateStatus.INVALID_INPUT), (3.0144, RateStatus.INVALID_INPUT),
                          (3.0244, RateStatus.INVALID_INPUT), (3.03, RateStatus.INITIALISING)]
+
+
+def test_live_samples_beyond_the_sensor_ranges_are_rejected_counted_and_never_published(
+        tmp_path: Path) -> None:
+    """Over python-can's virtual bus: PI at 900 kPa (device.pi_max_pa 800 kPa + 5 %) from 40 ms
+    on, and PD at 6 kPa (full scale 5 kPa + 5 %) from 100 ms on: no estimate from either, the
+    rejections in DIAG page 1 and on the STATUS= line; the output is replay's."""
+    import cantools
+
+    from tests.synth import DBC
+
+    config = make_config(tmp_path)
+    frames = stream(0.15, lambda t: 200.0 if t < 0.04 else 900.0, lambda t: 1.0 if t < 0.1 else 6.0)
+    clock = FakeClock(base=START)  # frozen: the frames' own times drive the output
+    tap = Tap()
+    service = Service(config, clock=clock, tap=tap)
+    service.start()
+    sender = can.Bus(interface="virtual", channel=config.can.channel, preserve_timestamps=True,
+                     ignore_config=True)
+    try:
+        for frame in frames:
+            sender.send(can.Message(timestamp=frame.timestamp_s, arbitration_id=frame.arbitration_id,
+                                    data=frame.data, is_extended_id=True))
+        for _ in range(len(frames) + 10):
+            service.step()
+            if len(tap.received) == len(frames):
+                break
+        status = service.status_line()
+    finally:
+        service.stop()
+        sender.shutdown()
+    live = tap.frames(Cause.START, Cause.FRAME, Cause.TICK)
+    assert len(tap.received) == len(frames) and live == reference(config, tap.received)
+    published = [f.timestamp_s - T0 for f in live if service.pipeline.carries_estimate(f)]
+    assert published and max(published) < 0.041  # PD at 40.4 ms with PI at 39 ms, the last
+    assert "rejected 160 (beyond sensor range 160)" in status  # 110 PI + 50 PD frames
+    diag = cantools.database.load_file(DBC).get_message_by_name("RTRATE_DIAG")
+    page1 = [diag.decode(f.data, decode_choices=False) for f in live
+             if f.arbitration_id == 0x18FF6190 and f.timestamp_s == T0 + 0.1 and f.data[0] & 0x0F == 1]
+    # at 100 ms: the PI frames from 40 ms on (the PD frame at 100.4 ms comes later)
+    assert [(p["DIAG_RxSensorFrames"], p["DIAG_RxRejected"]) for p in page1] == [(140, 60)]

@@ -31,16 +31,24 @@ INPUTS = {  # message → (quantity, value signal, data ID)
 }
 
 
-def sensor_decoder(name: str) -> SensorDecoder:
+# the bundled config's sensor ranges with their margin (rtrate.pipeline.setup), SI units
+SENSOR_RANGES = {"PI_SENSOR": (-math.inf, 840e3), "PD_SENSOR": (-5250.0, 5250.0),
+                 "TI_SENSOR": (250.0, 350.0)}
+
+
+def sensor_decoder(name: str, limited: bool = False) -> SensorDecoder:
     quantity, signal, data_id = INPUTS[name]
     prefix = name.split("_")[0]
     return SensorDecoder(quantity, compile_message(DB, name), signal, f"{prefix}_Counter",
-                         f"{prefix}_CRC", True, data_id)
+                         f"{prefix}_CRC", True, data_id, SENSOR_RANGES[name] if limited else None)
 
 
 # one frame: (raw value, counter step, bytes 2-5, byte 6 high nibble, corrupt CRC, length)
 frame_specs = st.tuples(
-    st.one_of(st.integers(0, 0xFFFF), st.sampled_from([0, 0xFAFF, 0xFB00, 0xFE00, 0xFFFF])),
+    st.one_of(st.integers(0, 0xFFFF), st.sampled_from([0, 0xFAFF, 0xFB00, 0xFE00, 0xFFFF]),
+              # the edges of the sensor ranges: PI 42000, PD 26750 and 37250, TI 7996 and 11195
+              st.sampled_from([41999, 42000, 42001, 26749, 26750, 37250, 37251, 7995, 7996,
+                               11195, 11196])),
     st.sampled_from([1, 1, 1, 1, 0, 2, 4, 5, 9]),
     st.one_of(st.just(0), st.integers(0, 0xFFFF_FFFF)),
     st.sampled_from([0, 0, 0, 0x10]),
@@ -60,11 +68,12 @@ def payloads(specs: list[tuple[int, int, int, int, bool, int]], data_id: int) ->
 
 
 @PROPERTY
-@given(st.sampled_from(sorted(INPUTS)), st.lists(frame_specs, max_size=60), st.lists(st.binary(max_size=9), max_size=5))
+@given(st.sampled_from(sorted(INPUTS)), st.booleans(), st.lists(frame_specs, max_size=60),
+       st.lists(st.binary(max_size=9), max_size=5))
 def test_compiled_decoder_equals_the_general_path(
-    name: str, specs: list[tuple[int, int, int, int, bool, int]], noise: list[bytes]
+    name: str, limited: bool, specs: list[tuple[int, int, int, int, bool, int]], noise: list[bytes]
 ) -> None:
-    compiled, general = sensor_decoder(name), sensor_decoder(name)
+    compiled, general = sensor_decoder(name, limited), sensor_decoder(name, limited)
     for data in payloads(specs, INPUTS[name][2]) + noise:
         assert compiled.decode_data(data) == general._decode_general(data), data.hex()
         assert compiled.counts == general.counts

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import cantools
@@ -136,8 +137,10 @@ def test_crc_errors_and_reserved_values_are_rejected_not_published() -> None:
 
 
 def test_saturated_rate_is_degraded_and_laminar_limit_is_degraded() -> None:
-    # p_d = 30 kPa at p_i = 200 kPa: K p_i p_d ≈ 45 MPa/s, beyond RATE_DpDt's range
-    _, out = run(stream(0.01, lambda t: 200.0, lambda t: 30.0))
+    # p_d = 30 kPa at p_i = 200 kPa: K p_i p_d ≈ 45 MPa/s, beyond RATE_DpDt's range (with a
+    # differential sensor of ±32 kPa: the bundled ±5 kPa one rejects 30 kPa, test below)
+    wide = replace(CONFIG, device=replace(CONFIG.device, pd_full_scale_pa=32000.0))
+    _, out = run(stream(0.01, lambda t: 200.0, lambda t: 30.0), wide)
     statuses = {v["RATE_Status"] for _, v in rate_frames(out)} - {RateStatus.INITIALISING}
     assert statuses == {RateStatus.DEGRADED}
     # p_d = 2 kPa at 200 kPa: 3000 kPa/s, Re above 2000 but encodable

@@ -268,3 +268,31 @@ def test_a_minute_of_silence_costs_the_frames_the_daemon_would_send(tmp_path: Pa
     # keep-alives at 34.4 ms + k · 10 ms and DIAG at n · 100 ms, before 60 s − max_skew
     assert summary.outputs_by_status["INVALID_INPUT"] == 5997
     assert summary.diag_frames == 599 * 5
+
+
+@pytest.mark.parametrize(("p_i_kpa", "p_d_kpa"), [(900.0, 1.0), (200.0, 6.0), (200.0, -6.0)])
+def test_samples_beyond_the_sensor_ranges_are_rejected_and_counted_never_published(
+        tmp_path: Path, p_i_kpa: float, p_d_kpa: float) -> None:
+    """PI above device.pi_max_pa (800 kPa) + 5 %, |PD| above pd_full_scale_pa (5 kPa) + 5 %:
+    valid until 20 ms, then the bad input; no estimate from it, INVALID_INPUT once stale."""
+    frames = stream(0.1, lambda t: 200.0 if t < 0.02 else p_i_kpa,
+                    lambda t: 1.0 if t < 0.02 else p_d_kpa)
+    csv = tmp_path / "o.csv"
+    summary = replay(write_candump(frames, tmp_path / "in.log"), CONFIG, csv_path=csv)
+    assert summary.rejections["beyond_sensor_range"] == 80  # the PI or PD frames from 20 ms on
+    rows = [r.split(",") for r in csv.read_text().splitlines()[1:]]
+    published = [float(r[0]) - T0 for r in rows if r[-1] in ("VALID", "DEGRADED")]
+    assert published and max(published) < 0.021  # the last: PD at 20.4 ms with PI at 19 ms
+    later = {r[-1] for r in rows if float(r[0]) > T0 + 0.03}
+    assert later == {"INVALID_INPUT"}
+
+
+def test_at_the_edge_of_the_differential_range_degraded_beyond_the_margin_rejected(tmp_path: Path) -> None:
+    """|p_d| at full scale (5 kPa) and up to the 5 % margin: used, DEGRADED; one bit beyond: rejected."""
+    for p_d_kpa, used in ((5.1, True), (5.25, True), (5.251, False), (-5.25, True), (-5.251, False)):
+        csv = tmp_path / "o.csv"
+        summary = replay(write_candump(stream(0.02, lambda t: 600.0, lambda t, v=p_d_kpa: v),
+                                       tmp_path / "in.log"), CONFIG, csv_path=csv)
+        statuses = {r.split(",")[-1] for r in csv.read_text().splitlines()[1:]} - {"INITIALISING"}
+        assert statuses == ({"DEGRADED"} if used else set()), p_d_kpa
+        assert summary.rejections.get("beyond_sensor_range", 0) == (0 if used else 20), p_d_kpa

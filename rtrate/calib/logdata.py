@@ -1,9 +1,8 @@
 """A recorded log → validated sensor samples → a uniform time series (SI, log clock).
 
 Frames are decoded by the pipeline's :class:`~rtrate.matrix.decode.FrameDecoder`, built from the
-config's inputs the way :class:`~rtrate.pipeline.pipeline.Pipeline` builds it (DBC layouts, E2E
-counter and CRC, J1939 markers, ranges; the outputs and the estimator are not needed
-here), and p_i below
+config's inputs by the pipeline's own setup (DBC layouts, E2E counter and CRC, J1939 markers,
+the DBC's and the sensors' ranges; the outputs and the estimator are not needed here), and p_i below
 ``estimator.isothermal.min_p_i_pa`` is dropped as replay drops it, so a calibration sees
 exactly the samples the estimator would. The two pressure streams are not synchronised;
 both are put on one uniform grid (their median period) by linear interpolation, and a
@@ -24,8 +23,9 @@ from rtrate.calib.signal import BoolArray, FloatArray
 from rtrate.config.model import Config
 from rtrate.errors import CalibrationError, ConfigError, DbcError
 from rtrate.logs.files import BadLine, LogReader
-from rtrate.matrix.decode import FrameDecoder, SensorDecoder
-from rtrate.matrix.layout import compile_message, load_dbc
+from rtrate.matrix.decode import FrameDecoder
+from rtrate.matrix.layout import load_dbc
+from rtrate.pipeline.setup import frame_decoder as pipeline_frame_decoder
 from rtrate.values import CanFrame, Quantity
 
 MIN_GRID_SAMPLES = 200  # fewer grid points than this: too short to calibrate anything
@@ -77,22 +77,9 @@ _QUANTITY = {"p_i": Quantity.P_I, "p_d": Quantity.P_D, "theta_i": Quantity.THETA
 
 
 def frame_decoder(config: Config) -> FrameDecoder:
-    """The sensor decoders of ``config``'s inputs, built as the pipeline builds them."""
-    db = load_dbc(config.can.dbc_path)
-    decoders = []
-    for inp in (config.can.p_i, config.can.p_d, config.can.theta_i):
-        if inp is None:
-            continue
-        try:
-            layout = compile_message(db, inp.message)
-            decoders.append(SensorDecoder(_QUANTITY[inp.name], layout, inp.signal,
-                                          inp.counter_signal, inp.crc_signal, inp.e2e, inp.data_id))
-        except (DbcError, ValueError) as err:
-            raise ConfigError(f"can.inputs.{inp.name}", str(err)) from err
-    try:
-        return FrameDecoder(decoders)
-    except ValueError as err:
-        raise ConfigError("can.inputs", str(err)) from err
+    """The sensor decoders of ``config``'s inputs, the pipeline's own (rtrate.pipeline.setup):
+    the same E2E, J1939, DBC-range and sensor-range verdicts as replay."""
+    return pipeline_frame_decoder(load_dbc(config.can.dbc_path), config)
 
 
 def read_samples(path: Path, config: Config) -> LogSamples:

@@ -43,7 +43,8 @@ def status_line(stats: DaemonStats, counters: PipelineCounters, output_status: R
     bus = f"{channel} up" if bus_up else f"{channel} DOWN"
     return (
         f"{output_status.name}; bus {bus}; rx {stats.rx_frames} frames "
-        f"({counters.accepted} sensor ok), tx {stats.tx_frames}; behind: kernel drops "
+        f"({counters.accepted} sensor ok), rejected {counters.rejected} (beyond sensor range "
+        f"{counters.beyond_sensor_range}), tx {stats.tx_frames}; behind: kernel drops "
         f"{stats.kernel_drops}, shed {stats.shed}, late {stats.tx_late}; faults: "
         f"error frames {stats.error_frames}, bus {stats.bus_faults}, rx {stats.rx_errors}, "
         f"tx dropped {stats.tx_dropped}, reopens {stats.reopens}, "

@@ -10,7 +10,9 @@ For a frame of a configured input the first rule that applies gives the verdict:
 5. J1939 raw value of the measurement → ``reserved``, ``error_indicator`` or
    ``not_available`` (the counter has advanced: the frame itself was intact)
 6. raw value outside the DBC's [min|max] → ``out_of_range``
-7. otherwise ``valid``, with a :class:`~rtrate.values.Sample` in Pa or K.
+7. value outside the sensor's own range (``sensor_range``, in SI units; the pipeline gives
+   the configured ranges with their margin, rtrate.pipeline.setup) → ``beyond_sensor_range``
+8. otherwise ``valid``, with a :class:`~rtrate.values.Sample` in Pa or K.
 
 :class:`FrameDecoder` looks the identifier up in a dict; CAN error frames give
 ``error_frame`` whatever their identifier, frames of other identifiers ``ignored``.
@@ -26,6 +28,8 @@ tests/test_fast_paths.py pins the two to each other.
 
 from __future__ import annotations
 
+import bisect
+import math
 import struct
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -55,7 +59,8 @@ class Verdict(Enum):
     ERROR_INDICATOR = "error_indicator"
     NOT_AVAILABLE = "not_available"
     RESERVED = "reserved"
-    OUT_OF_RANGE = "out_of_range"
+    OUT_OF_RANGE = "out_of_range"  # outside the DBC signal's [min|max]
+    BEYOND_SENSOR_RANGE = "beyond_sensor_range"  # inside the DBC's, outside the sensor's range
     BAD_LENGTH = "bad_length"
     IGNORED = "ignored"  # not a configured input's identifier
     ERROR_FRAME = "error_frame"  # CAN error frame (any identifier)
@@ -99,8 +104,8 @@ class SensorDecoder:
     __slots__ = (
         "_counter", "_counter_shift", "_data_id", "_e2e", "_expected", "_intel", "_last_rejection",
         "_length", "_lost", "_offset", "_raw_max", "_raw_min", "_rejected", "_reserved_from",
-        "_results", "_scale", "_sign_bit", "_top_shift", "_valid", "_value", "_value_mask",
-        "_value_shift", "decode_data", "layout", "quantity",
+        "_results", "_scale", "_sensor_max", "_sensor_min", "_sign_bit", "_top_shift", "_valid",
+        "_value", "_value_mask", "_value_shift", "decode_data", "layout", "quantity",
     )
 
     decode_data: Callable[[bytes], float | None]
@@ -115,7 +120,10 @@ class SensorDecoder:
         crc_signal: str | None,
         e2e_enabled: bool,
         data_id: int,
+        sensor_range: tuple[float, float] | None = None,
     ) -> None:
+        """``sensor_range``: the (lowest, highest) value in Pa or K the sensor can report;
+        a value inside the DBC's range but outside this one is ``beyond_sensor_range``."""
         where = f"input {quantity.value} (message {layout.name})"
         value = layout.signal(value_signal)
         if value.multiplexer_ids is not None or value.is_multiplexer:
@@ -161,6 +169,7 @@ class SensorDecoder:
         self._top_shift = max(value.length - 8, 0)
         self._raw_min = value.raw_min
         self._raw_max = value.raw_max
+        self._sensor_min, self._sensor_max = self._sensor_raw_bounds(sensor_range, where)
         self._valid = 0
         self._rejected = [0] * len(_VERDICTS)  # frames per verdict index, rejections only
         self._last_rejection = _INDEX[Verdict.IGNORED]
@@ -244,8 +253,34 @@ class SensorDecoder:
             raw -= self._value_mask + 1
         if raw < self._raw_min or raw > self._raw_max:
             return self._reject(Verdict.OUT_OF_RANGE)
+        if raw < self._sensor_min or raw > self._sensor_max:
+            return self._reject(Verdict.BEYOND_SENSOR_RANGE)
         self._valid += 1
         return raw * self._scale + self._offset
+
+    def _sensor_raw_bounds(self, sensor_range: tuple[float, float] | None,
+                           where: str) -> tuple[int, int]:
+        """The raw values (within the DBC range) whose value ``raw * scale + offset``, computed
+        as decoding computes it, lies in ``sensor_range``: the check costs no conversion."""
+        lo, hi = self._raw_min, self._raw_max
+        if sensor_range is None:
+            return lo, hi
+        low_si, high_si = sensor_range
+        if math.isnan(low_si) or math.isnan(high_si) or low_si > high_si:
+            raise ValueError(f"{where}: sensor range {sensor_range!r}; expected (low, high), "
+                             "low <= high")
+        scale, offset = self._scale, self._offset
+        raws = range(lo, hi + 1)
+        if scale > 0.0:  # the value rises with raw (rounding keeps it monotonic)
+            first = bisect.bisect_left(raws, low_si, key=lambda r: r * scale + offset)
+            end = bisect.bisect_right(raws, high_si, key=lambda r: r * scale + offset)
+        elif scale < 0.0:
+            first = bisect.bisect_left(raws, -high_si, key=lambda r: -(r * scale + offset))
+            end = bisect.bisect_right(raws, -low_si, key=lambda r: -(r * scale + offset))
+        else:
+            first, end = (0, len(raws)) if low_si <= offset <= high_si else (0, 0)
+        # an empty range (first >= end) rejects every value: lo > hi
+        return (lo + first, lo + end - 1) if first < end else (hi + 1, lo - 1)
 
     def _compile(self) -> Callable[[bytes], float | None]:
         """The per-payload path for the matrix's layout (see the module doc), else general."""
@@ -262,8 +297,10 @@ class SensorDecoder:
             return general
         unpack = E2E_FIELDS.unpack
         low, mid, high, tail = crc_tables(self._data_id)
-        # raw values that are valid outright: inside the DBC range and below the J1939 range
-        raw_lo, raw_hi = self._raw_min, min(self._raw_max, self._reserved_from - 1)
+        # raw values that are valid outright: inside the DBC's and the sensor's range and below
+        # the J1939 range (the general path gives the verdict of any other)
+        raw_lo = max(self._raw_min, self._sensor_min)
+        raw_hi = min(self._raw_max, self._sensor_max, self._reserved_from - 1)
         scale, offset = self._scale, self._offset
 
         def decode_data(data: bytes) -> float | None:

@@ -32,6 +32,7 @@ from rtrate.estimators.base import (
     MeasurementValues,
     values_update,
 )
+from rtrate.matrix.decode import Verdict
 from rtrate.matrix.diag import DiagEncoder, DiagSnapshot
 from rtrate.matrix.encode import BrakeRateEncoder
 from rtrate.matrix.layout import load_dbc
@@ -75,8 +76,10 @@ class PipelineCounters:
     frames: int = 0
     sensor_frames: int = 0
     accepted: int = 0
+    rejected: int = 0  # sensor frames that gave no sample, for any reason (DIAG_RxRejected)
+    beyond_sensor_range: int = 0  # of which: a value outside the sensor's range and its margin
     unpaired: int = 0
-    implausible: int = 0
+    implausible: int = 0  # p_i below estimator.isothermal.min_p_i_pa
     bad_timestamps: int = 0  # frames with a timestamp that is no finite number: dropped
     resets: int = 0
     bus_errors: int = 0
@@ -267,6 +270,8 @@ class Pipeline:
             frames=sensor_frames + decoder.ignored_frames + decoder.error_frames,
             sensor_frames=sensor_frames,
             accepted=decoder.accepted_frames - self._counters.implausible,
+            rejected=decoder.rejected_frames + self._counters.implausible,
+            beyond_sensor_range=decoder.counts[Verdict.BEYOND_SENSOR_RANGE],
             unpaired=self.pairer.unpaired,
             bus_errors=self._counters.bus_errors + decoder.error_frames,
         )
