@@ -9,8 +9,8 @@ device:                       # the paper's final design (Hu et al. 2022, sectio
   tube_radius_m: 0.4e-3
   tube_length_m: 0.100
   heat_transfer_w_k: 1.12     # h_i·S_i = 10 W/(m²·K) × 0.112 m² (copper wire 300 kg/m³)
-  pi_max_pa: 8.0e5            # top of the container pressure range (absolute)
-  pd_full_scale_pa: 5000.0    # differential sensor range ±5 kPa
+  pi_max_pa: 8.0e5            # top of the container pressure range (absolute); p_i above it + 5 % is rejected
+  pd_full_scale_pa: 5000.0    # differential sensor range ±5 kPa; |p_d| at it DEGRADED, above it + 5 % rejected
   max_rate_pa_s: 2.0e6        # design maximum rate: 2000 kPa/s (supply 0.6 MPa, C = 2.2 dm³/(s·bar))
   max_time_constant_s: 0.05   # brake response up to 20 Hz
   max_reynolds: 2000.0        # laminar limit of the capillaries

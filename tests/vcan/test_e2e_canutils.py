@@ -28,9 +28,9 @@ keep-alives, DIAG pages) and the NOT_AVAILABLE frame of the orderly stop. Byte e
 whole sequence (counters included) also proves no output frame was dropped or reordered, and
 the decoded values (cantools, dbc/rtrate.dbc) are therefore equal as well.
 
-T is logged to 1 us. In the rare case that a periodic frame's due time falls within a
-microsecond of a frame's timestamp, the unrounded start decides the order; the test then
-retries with starts within +-0.5 us of the logged one and says so (see ``_replay_outputs``).
+T is logged to 1 us, and the output clock starts on its microsecond grid (rtrate.pipeline.clock),
+so the logged T is the start itself. ``_replay_outputs`` still retries with starts within
++-0.5 us of the logged one should the first replay differ, and says so.
 
 The flood variant plays the same log while cangen floods unrelated ids (29-bit ids, an
 11-bit id equal to the low bits of PI's id, a 29-bit id one bit off PI's) at the frame rate
@@ -159,9 +159,10 @@ def write_config(path: Path, iface: str) -> Path:
     """The bundled config on socketcan/``iface`` with the absolute DBC path.
 
     ``timing.timestamp_jump_s`` goes from 1 to 5 s: the pipeline restarts when a frame comes
-    more than that after the previous one (or the start), and ``replay --start`` cannot
-    reproduce the idle ticks' keep-alives across such a restart; in an emulated VM the
-    first frame may come more than 1 s after the daemon's start. ``max_skew_s`` and
+    more than that after the previous one (or the start); in an emulated VM the first frame
+    may come more than 1 s after the daemon's start, and although ``replay --start`` sends
+    the idle ticks' keep-alives through such a gap as the daemon does, the frames due within
+    the hold-back before the restarting frame depend on the loop's timing there. ``max_skew_s`` and
     ``stale_timeout_s`` are multiplied by SLOWDOWN, as the log's time is, and so is the
     daemon's ``shed_after_s``. Nothing else changes.
     """
