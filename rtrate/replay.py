@@ -79,8 +79,6 @@ def replay(
     """
     _refuse_overwriting(input_path, {"--output": output, "--csv": csv_path})
     pipeline = Pipeline(config)
-    clock = pipeline.clock
-    jump_s = config.timing.timestamp_jump_s
     sensor_ids = frozenset(
         pipeline.decoder.decoder(q).layout.frame_id for q in pipeline.decoder.quantities
     )
@@ -97,14 +95,13 @@ def replay(
             csv.write(CSV_HEADER)
         with LogReader(input_path, id_filter=sensor_ids) as reader:
             meter = _Progress(progress, reader.total_bytes) if progress else None
+            # through a silence longer than timing.timestamp_jump_s the daemon's idle ticks keep
+            # sending: process() hands those frames here a second at a time (Pipeline.idle_sink)
+            pipeline.idle_sink = lambda idle: _write(idle, writer, csv, pipeline, summary)
             if start_s is not None:
                 _write(pipeline.start(start_s), writer, csv, pipeline, summary)
             for n, item in enumerate(reader):
                 if isinstance(item, CanFrame):
-                    if item.timestamp_s - clock.last_t > jump_s:
-                        # a silence: the daemon's idle ticks keep sending through it
-                        for idle in pipeline.idle_frames(item.timestamp_s):
-                            _write(idle, writer, csv, pipeline, summary)
                     out = pipeline.process(item)
                 elif isinstance(item, BadLine):
                     summary.bad_lines += 1

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 
 from rtrate.config.model import Config
@@ -111,6 +111,9 @@ class Pipeline:
         self.clock = OutputClock(config.timing)
         self._min_p_i_pa = config.estimator.isothermal.min_p_i_pa
         self._channel = can.channel
+        self._jump_s = config.timing.timestamp_jump_s
+        # replay's: where process() hands what a silence owes before the frame ending it (below)
+        self.idle_sink: Callable[[list[CanFrame]], None] | None = None
         self._estimator_code = ESTIMATOR_CODES.get(self.estimator.name, 15)
         # bound methods of the per-frame steps, looked up once
         self._tick = self.clock.tick
@@ -144,13 +147,21 @@ class Pipeline:
 
     # -- frames -----------------------------------------------------------------------
     def process(self, frame: CanFrame) -> list[CanFrame]:
-        """Consume one received frame; return the frames to send, in order."""
+        """Consume one received frame; return the frames to send, in order.
+
+        With :attr:`idle_sink` set (replay), a frame more than ``timing.timestamp_jump_s``
+        after the last one first hands the sink :meth:`idle_frames` (what the daemon's idle
+        ticks sent through the silence), list by list; the returned frames follow them.
+        """
         t, ident, data, extended, _, error_frame, remote_frame, fd_frame = frame
         clock = self.clock
         if clock.last_t <= t < clock.quiet_until:  # nothing due (clock.py); no call: −0.1 µs, 4 %
             clock.last_t = t
             out: list[CanFrame] = []
         elif _isfinite(t):
+            if t - clock.last_t > self._jump_s and self.idle_sink is not None:
+                for idle in self.idle_frames(t):  # a silence ends: what the daemon sent through it
+                    self.idle_sink(idle)
             out = self._render(self._tick(t))
         else:  # no time to act on: nothing is due, nothing decoded (only here: NaN and ±inf fail above)
             self._counters.bad_timestamps += 1
@@ -205,11 +216,11 @@ class Pipeline:
         beyond the jump limit). So this is every keep-alive and RTRATE_DIAG page due before
         ``t_s − max_skew_s``, in lists of at most ``IDLE_CHUNK_S`` of schedule time: the
         work and memory of an hour's silence are those of its frames, one list at a time.
-        Replay calls it before :meth:`process` for such a frame; the daemon never needs to.
+        :meth:`process` hands them to :attr:`idle_sink` (replay's); the daemon never needs to.
         """
         clock = self.clock
         timing = self.config.timing
-        if not (clock.started and _isfinite(t_s) and t_s - clock.last_t > timing.timestamp_jump_s):
+        if not (clock.started and _isfinite(t_s) and t_s - clock.last_t > self._jump_s):
             return
         # due < t − max_skew on the microsecond grid: due <= that minus one microsecond
         limit = grid_s(micros(t_s) - micros(timing.max_skew_s) - 1)
