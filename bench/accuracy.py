@@ -68,11 +68,17 @@ def scenario_config(base: Config, result: SimResult, kind: str, *, theta_sensor:
     """``base`` with the device the scenario's estimator is told about (its ``nominal``)."""
     s = result.scenario
     nominal = nominal_device(s)
+    pi, pd = s.sensors.pi, s.sensors.pd
     device = dataclasses.replace(
         base.device,
         volume_m3=nominal["volume_m3"],
         tube=Tube(nominal["channels"], nominal["radius_m"], nominal["length_m"]),
         heat_transfer_w_k=nominal["hs_w_k"],
+        # the simulated sensors' ranges (docs/SIMULATOR.md: p_d ±35 kPa, p_i to 1.2 MPa) as far
+        # as the config allows: the pipeline rejects values beyond the sensor range it is told
+        # of, and the bundled ±5 kPa would reject the valve-opening spikes these sensors read
+        pi_max_pa=min(pi.adc_max_pa, 1.285e6),
+        pd_full_scale_pa=min(max(-pd.adc_min_pa, pd.adc_max_pa), 32000.0),
     )
     ambient = dataclasses.replace(
         base.ambient, pressure_pa=s.ambient.pressure_pa, temperature_k=s.ambient.temperature_k,
