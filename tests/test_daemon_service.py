@@ -313,6 +313,7 @@ def test_through_a_silence_longer_than_the_jump_limit_replay_sends_what_the_daem
     medium.deliver(frames)
     service.start()
     run_until(service, clock, T0 + 3.1)
+    service.stop()
     live = [(f.timestamp_s, f.arbitration_id, f.data) for f in tap.frames(Cause.START, Cause.FRAME, Cause.TICK)]
     out = tmp_path / "replay.log"
     replay(write_candump(tap.received, tmp_path / "received.log"), config, output=out,
