@@ -25,14 +25,20 @@ def test_bundled_config_loads_with_the_paper_design() -> None:
     assert config.estimator.kind == "isothermal"
 
 
-def test_empty_document_gives_the_defaults() -> None:
-    config = parse_config("")
+def test_a_minimal_document_gives_the_defaults() -> None:
+    config = parse_config("version: 1")
     assert config.device.tube.radius_m == 0.4e-3
     assert config.ambient.density_kg_m3 == pytest.approx(101325.0 / (287.0 * 293.0))
 
 
+@pytest.mark.parametrize("text", ["", "# only a comment\n", "null\n", "---\n...\n"])
+def test_an_empty_document_is_an_error_not_all_defaults(text: str) -> None:
+    with pytest.raises(ConfigError, match=r"^the config is empty \(expected a mapping"):
+        parse_config(text)
+
+
 def test_config_objects_are_frozen() -> None:
-    config = parse_config("")
+    config = parse_config("version: 1")
     with pytest.raises(AttributeError):
         config.device.volume_m3 = 1.0  # type: ignore[misc]
 

@@ -55,3 +55,57 @@ def test_section_subsections_keep_the_error_factory() -> None:
     root = Section({"a": {"b": "x"}}, "", scenario_error)
     with pytest.raises(ScenarioError, match=r"^a\.b: expected a number"):
         root.section("a").number("b")
+
+
+# -- the loader refuses what PyYAML would take silently or fail on ----------------------
+
+def test_small_aliases_and_merge_keys_still_load() -> None:
+    doc = load_yaml("base: &b {size_m: 2.0, count: 4}\none: *b\ntwo: {<<: *b, count: 5}\n")
+    assert doc["one"] == {"size_m": 2.0, "count": 4}
+    assert doc["two"] == {"size_m": 2.0, "count": 5}  # an explicit key over a merged one
+
+
+def test_the_alias_budget_counts_every_node_an_alias_stands_for() -> None:
+    # a 100-item list (101 nodes) used through aliases 99 times: 9999 nodes, within budget
+    items = ", ".join(["1"] * 100)
+    uses = ", ".join(["*a"] * 99)
+    assert len(load_yaml(f"a: &a [{items}]\nb: [{uses}]\n")["b"]) == 99
+    with pytest.raises(ConfigError, match=r"^b\[99\]: aliases stand for more than 10000 nodes"):
+        load_yaml(f"a: &a [{items}]\nb: [{uses}, *a]\n")
+
+
+def test_nesting_is_limited_before_the_composer_recurses() -> None:
+    assert load_yaml("a: " + "[" * 31 + "]" * 31)  # the root mapping, a and 31 lists: 32 levels
+    with pytest.raises(ConfigError, match=r"nested deeper than 32 levels at line 1"):
+        load_yaml("a: " + "[" * 32 + "]" * 32)
+    with pytest.raises(ConfigError, match=r"nested deeper than 32 levels"):
+        load_yaml("[" * 100_000)  # no RecursionError, whatever the depth
+
+
+@pytest.mark.parametrize(("text", "key_path", "fragment"), [
+    ("a:\n  - {x: 1, x: 2}\n", "a[0].x", "duplicate key: written at line 2 and again at line 2"),
+    ("1: a\n0x1: b\n", "1", "duplicate key"),  # the same key however it is written
+    ("a: !!float abc\n", "a", "cannot read 'abc' as !!float at line 1"),
+    ("a: !!bool maybe\n", "a", "cannot read 'maybe' as !!bool"),
+    ("a: !!timestamp 2001-13-45\n", "a", "as !!timestamp"),
+    ("a: !custom 1\n", "a", "tag !custom at line 1 is not supported"),
+    ("a: !!str {b: 1}\n", "a", "tag !!str on a mapping at line 1 is not supported"),
+])
+def test_loader_errors_name_the_key_path(text: str, key_path: str, fragment: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_yaml(text)
+    assert info.value.key_path == key_path and fragment in str(info.value)
+
+
+def test_syntax_errors_go_through_the_callers_error_factory() -> None:
+    with pytest.raises(ScenarioError, match=r"^not valid YAML at line 1, column 7: expected the node content"):
+        load_yaml("a: [1,", error=scenario_error)
+
+
+def test_an_integer_beyond_the_float_range_is_not_finite() -> None:
+    # built from Python data (no loader limit): float() would raise OverflowError
+    with pytest.raises(ConfigError, match=r"^inner\.size_m: expected a finite number, got "
+                       r"int <an integer of 401 digits>"):
+        build(Outer, {"inner": {"size_m": 10**400}})
+    with pytest.raises(ConfigError, match=r"^n: expected a finite number, got <an integer of 401"):
+        Section({"n": -(10**400)}, "").number("n")

@@ -10,9 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from rtrate.config.schema import Section, load_yaml
+from rtrate.config.schema import Section, describe, load_yaml, shown
 from rtrate.errors import ConfigError
 from rtrate.physics import (
     Gas,
@@ -22,6 +20,7 @@ from rtrate.physics import (
     rate_coefficient,
     viscosity_pa_s,
 )
+from rtrate.textfiles import CONFIG_MAX_BYTES, decode_utf8, read_bounded
 
 DEFAULT_CONFIG_PATH = Path("/etc/rtrate/rtrate.yaml")
 BUNDLED_CONFIG_PATH = Path(__file__).resolve().parents[2] / "config" / "rtrate.yaml"
@@ -151,31 +150,38 @@ class Config:
 
 
 def load_config(path: Path | str) -> Config:
-    """Read and validate a config file; raises ConfigError naming the key path."""
+    """Read and validate a config file; raises ConfigError naming the key path.
+
+    The file is read with a bounded read (at most :data:`~rtrate.textfiles.CONFIG_MAX_BYTES`)
+    and must be UTF-8.
+    """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        data = read_bounded(path, CONFIG_MAX_BYTES, "a config file")
+        text = decode_utf8(data)
     except OSError as err:
         raise ConfigError("", f"cannot read config file {path}: {err.strerror or err}") from err
+    except ValueError as err:
+        raise ConfigError("", f"cannot read config file {path}: {err}") from None
     return parse_config(text, source=path)
 
 
 def parse_config(text: str, source: Path | None = None) -> Config:
-    """Validate YAML text; relative paths resolve against ``source``'s directory (else cwd)."""
+    """Validate YAML text; relative paths resolve against ``source``'s directory (else cwd).
+
+    An empty document (nothing but comments, or null) is an error, not "all defaults": a
+    config that says nothing is more likely a truncated or wrong file than a choice.
+    """
     where = str(source) if source else "<config>"
     try:
         document = load_yaml(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ConfigError("", f"{where}: not valid YAML{at}: {getattr(err, 'problem', err)}") from err
-    base_dir = source.resolve().parent if source else Path.cwd()
-    root = Section(document, "")
-    try:
-        config = _parse_root(root, base_dir, source)
+        if document is None:
+            raise ConfigError("", "the config is empty (expected a mapping of sections, at "
+                              "least 'version: 1')")
+        base_dir = source.resolve().parent if source else Path.cwd()
+        return _parse_root(Section(document, ""), base_dir, source)
     except ConfigError as err:
         raise ConfigError(err.key_path, f"{err.detail} (in {where})") from None
-    return config
 
 
 def _parse_root(root: Section, base_dir: Path, source: Path | None) -> Config:
@@ -194,11 +200,13 @@ def _parse_root(root: Section, base_dir: Path, source: Path | None) -> Config:
 
 def _parse_gas(s: Section) -> Gas:
     gas = Gas(
-        gas_constant_j_kg_k=s.number("gas_constant_j_kg_k", 287.0, min_value=1.0, unit="J/(kg·K)"),
-        cv_j_kg_k=s.number("cv_j_kg_k", 718.0, min_value=1.0, unit="J/(kg·K)"),
+        # bounds of real gases (R: SF6 57 to H2 4124 J/(kg·K)), so that no product or
+        # quotient of them under- or overflows
+        gas_constant_j_kg_k=s.number("gas_constant_j_kg_k", 287.0, min_value=20.0, max_value=5000.0, unit="J/(kg·K)"),
+        cv_j_kg_k=s.number("cv_j_kg_k", 718.0, min_value=100.0, max_value=20000.0, unit="J/(kg·K)"),
         sutherland_mu0_pa_s=s.number("sutherland_mu0_pa_s", 1.716e-5, min_value=1e-7, max_value=1e-3, unit="Pa·s"),
-        sutherland_t0_k=s.number("sutherland_t0_k", 273.15, min_value=1.0, unit="K"),
-        sutherland_c_k=s.number("sutherland_c_k", 110.4, min_value=0.0, unit="K"),
+        sutherland_t0_k=s.number("sutherland_t0_k", 273.15, min_value=100.0, max_value=1000.0, unit="K"),
+        sutherland_c_k=s.number("sutherland_c_k", 110.4, min_value=0.0, max_value=2000.0, unit="K"),
     )
     s.done()
     return gas
@@ -223,7 +231,8 @@ def _parse_device(s: Section) -> DeviceConfig:
     device = DeviceConfig(
         volume_m3=volume,
         tube=tube,
-        heat_transfer_w_k=s.number("heat_transfer_w_k", 1.12, min_value=0.0, max_value=1e4, unit="W/K"),
+        # > 0: the Kalman filter's state holds ln(h_i·S_i); an adiabatic container is not one
+        heat_transfer_w_k=s.number("heat_transfer_w_k", 1.12, min_value=1e-3, max_value=1e4, unit="W/K"),
         pi_max_pa=s.number("pi_max_pa", 8.0e5, min_value=1.2e5, max_value=1.285e6, unit="Pa"),
         pd_full_scale_pa=s.number("pd_full_scale_pa", 5000.0, min_value=10.0, max_value=32000.0, unit="Pa"),
         max_rate_pa_s=s.number("max_rate_pa_s", 2.0e6, min_value=1e3, max_value=3.2e7, unit="Pa/s"),
@@ -269,7 +278,7 @@ def _parse_output(s: Section, message: str, data_id: int) -> OutputConfig:
 
 def _parse_can(s: Section, base_dir: Path) -> CanConfig:
     interface = s.string("interface", "socketcan")
-    channel = str(s.raw("channel", "can0"))
+    channel = check_channel(s.raw("channel", "can0"), interface, s.key_path("channel"))
     bitrate_raw = s.raw("bitrate")
     bitrate = None
     if bitrate_raw is not None:
@@ -296,9 +305,31 @@ def _parse_can(s: Section, base_dir: Path) -> CanConfig:
     outputs.done()
     receive_own = s.boolean("receive_own_messages", False)
     s.done()
-    if not channel:
-        raise ConfigError("can.channel", "expected a non-empty channel name")
     return CanConfig(interface, channel, bitrate, dbc_path, p_i, p_d, theta_i, brake_rate, diag, receive_own)
+
+
+IFNAMSIZ = 16  # Linux network interface names: at most 15 bytes and the NUL
+
+
+def check_channel(value: object, interface: str, key: str) -> str:
+    """The channel name ``value`` given at ``key`` for python-can's ``interface``.
+
+    A string (or a non-negative integer channel number, as some interfaces number them)
+    without whitespace or control characters; for SocketCAN a valid Linux interface name
+    (1 to 15 bytes, no ``/``, not ``.`` or ``..``). ConfigError naming ``key`` otherwise.
+    """
+    if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
+        value = str(value)
+    if not isinstance(value, str):
+        raise ConfigError(key, f"expected a channel name (a string), got {describe(value)}")
+    if not value or len(value) > 64 or any(ch.isspace() or not ch.isprintable() for ch in value):
+        raise ConfigError(key, "expected a channel name of 1 to 64 characters without spaces "
+                          f"or control characters, got {shown(value)}")
+    if interface == "socketcan" and (len(value.encode()) >= IFNAMSIZ or "/" in value
+                                     or value in (".", "..")):
+        raise ConfigError(key, "expected a network interface name (at most 15 bytes, no '/', "
+                          f"not '.' or '..') for interface socketcan, got {shown(value)}")
+    return value
 
 
 def _parse_timing(s: Section) -> TimingConfig:

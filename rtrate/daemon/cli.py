@@ -21,9 +21,9 @@ from rtrate.config.model import (
     ESTIMATORS,
     LOG_LEVELS,
     Config,
+    check_channel,
     load_config,
 )
-from rtrate.errors import ConfigError
 
 # syslog priorities for journald's "<N>" line prefixes (sd-daemon(3))
 _SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
@@ -89,9 +89,8 @@ def _loader(path: Path, channel: str | None) -> Config:
     config = load_config(path)
     if channel is None:
         return config
-    if not channel or channel.split() != [channel]:
-        raise ConfigError("--channel", f"expected an interface name without spaces, got {channel!r}")
-    return replace(config, can=replace(config.can, channel=channel))
+    checked = check_channel(channel, config.can.interface, "--channel")
+    return replace(config, can=replace(config.can, channel=checked))
 
 
 def run_command(args: argparse.Namespace) -> int:

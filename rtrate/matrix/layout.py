@@ -32,6 +32,7 @@ import cantools.errors
 from cantools.database.can import Database, Message, Signal
 
 from rtrate.errors import DbcError
+from rtrate.textfiles import DBC_MAX_BYTES, read_bounded
 
 #: Bit 31 marks an extended identifier in a DBC file (``BO_ 2365542528`` is 0x0CFF5080).
 DBC_EXTENDED_FLAG = 0x8000_0000
@@ -96,17 +97,38 @@ def frame_key(arbitration_id: int, is_extended: bool) -> int:
     return (arbitration_id << 1) | bool(is_extended)
 
 
-def load_dbc(path: Path) -> Database:
-    """Parse the DBC file at ``path`` (once, at start-up); errors become :class:`DbcError`."""
+def load_dbc(path: Path, key: str = "can.dbc") -> Database:
+    """Parse the DBC file at ``path`` (once, at start-up); errors become :class:`DbcError`.
+
+    ``key`` is the config key or option that named the file; every message starts with it
+    and the path. The file is read with a bounded read (at most
+    :data:`~rtrate.textfiles.DBC_MAX_BYTES`) and decoded as cantools decodes DBC files
+    (cp1252, undecodable bytes replaced).
+    """
+    where = f"{key}: {path}"
     try:
-        db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
-    except (OSError, UnicodeError) as err:
-        raise DbcError(f"{path}: cannot read the DBC file: {err}") from err
-    except (cantools.errors.Error, ValueError, KeyError, IndexError, TypeError) as err:
-        raise DbcError(f"{path}: not a valid DBC file: {err}") from err
+        data = read_bounded(path, DBC_MAX_BYTES, "a DBC file")
+    except OSError as err:
+        raise DbcError(f"{where}: cannot read the DBC file: {err.strerror or err}") from err
+    except ValueError as err:  # a NUL in the path
+        raise DbcError(f"{where}: cannot read the DBC file: {err}") from err
+    if not data.strip():
+        raise DbcError(f"{where}: not a valid DBC file: it is empty")
+    try:
+        db = cantools.database.load_string(data.decode("cp1252", errors="replace"),
+                                           database_format="dbc", strict=True)
+    except (cantools.errors.Error, ValueError, KeyError, IndexError, TypeError,
+            AttributeError, RecursionError) as err:
+        raise DbcError(f"{where}: not a valid DBC file: {_short(str(err))}") from err
     if not isinstance(db, Database):
-        raise DbcError(f"{path}: expected a CAN database, got {type(db).__name__}")
+        raise DbcError(f"{where}: expected a CAN database, got {type(db).__name__}")
     return db
+
+
+def _short(text: str, limit: int = 300) -> str:
+    """A parser's message fit for a log line: control characters escaped, cut to ``limit``."""
+    text = "".join(ch if ch.isprintable() else f"\\x{ord(ch):02x}" for ch in text[: limit + 1])
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,6 +1,6 @@
 """Sensor streams to CAN frames per dbc/rtrate.dbc (E2E counter and CRC), plus background.
 
-The DBC is read once with cantools and the three sensor layouts are compiled into
+The DBC is read once with cantools (through :func:`rtrate.matrix.layout.load_dbc`) and the three sensor layouts are compiled into
 (start bit, length, SI factor, SI offset); frames are then packed directly (Intel byte
 order, unsigned). Readings outside a signal's valid raw range 0x0000–0xFAFF saturate, so
 a valid reading never produces a J1939 reserved, error or not-available value. Timestamps
@@ -18,6 +18,7 @@ import numpy as np
 
 from rtrate.errors import DbcError
 from rtrate.matrix.e2e import e2e_crc
+from rtrate.matrix.layout import load_dbc
 from rtrate.sim.params import BackgroundParams
 from rtrate.sim.sensors import SensorStream
 from rtrate.values import CanFrame
@@ -60,12 +61,7 @@ def _signal(message: cantools.database.Message, name: str) -> cantools.database.
 def load_layouts(dbc_path: Path | None = None) -> dict[str, SensorLayout]:
     """Compile the PI, PD and TI sensor layouts of the DBC (default: the project's)."""
     path = DEFAULT_DBC_PATH if dbc_path is None else dbc_path
-    try:
-        db = cantools.database.load_file(str(path))
-    except (OSError, cantools.database.UnsupportedDatabaseFormatError) as err:
-        raise DbcError(f"{path}: cannot load DBC: {err}") from err
-    if not isinstance(db, cantools.database.can.Database):
-        raise DbcError(f"{path}: expected a CAN database")
+    db = load_dbc(path, key="--dbc")  # bounded read; DbcError naming the option and the path
     layouts: dict[str, SensorLayout] = {}
     for key, (msg_name, value_name, counter_name, crc_name) in SENSOR_MESSAGES.items():
         try:

@@ -14,11 +14,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from rtrate.config.schema import build, describe, load_yaml
 from rtrate.errors import ScenarioError
 from rtrate.sim.params import Scenario, scenario_error
+from rtrate.textfiles import SCENARIO_MAX_BYTES, decode_utf8, read_bounded
 
 BUNDLED_DIR = Path(__file__).resolve().parent / "scenarios"
 SENSOR_IDS = frozenset((0x0CFF5080, 0x0CFF5181, 0x18FF5282, 0x0CFF6090, 0x18FF6190))
@@ -36,16 +35,20 @@ def list_scenarios() -> list[tuple[str, str]]:
 
 
 def _read_yaml(path: Path) -> dict[str, Any]:
+    """The top-level mapping of a scenario file (bounded read, UTF-8, the strict loader)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = decode_utf8(read_bounded(path, SCENARIO_MAX_BYTES, "a scenario file"))
     except OSError as err:
-        raise ScenarioError(f"{path}: cannot read scenario file: {err.strerror}") from err
+        raise ScenarioError(f"{path}: cannot read scenario file: {err.strerror or err}") from err
+    except ValueError as err:
+        raise ScenarioError(f"{path}: cannot read scenario file: {err}") from None
     try:
-        data = load_yaml(text)
-    except yaml.YAMLError as err:
-        raise ScenarioError(f"{path}: not valid YAML: {err}") from err
+        data = load_yaml(text, error=scenario_error)
+    except ScenarioError as err:
+        raise ScenarioError(f"{path}: {err}") from None
     if data is None:
-        data = {}
+        raise ScenarioError(f"{path}: the scenario file is empty (expected a mapping; "
+                            "'base: paper' for the paper's case)")
     if not isinstance(data, dict):
         raise ScenarioError(f"{path}: expected a mapping at the top level, got {describe(data)}")
     return data
@@ -100,9 +103,9 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not sep or not all(parts):
         raise ScenarioError(f"--set {text!r}: expected key.path=value")
     try:
-        value = load_yaml(raw) if raw.strip() else None
-    except yaml.YAMLError as err:
-        raise ScenarioError(f"--set {text!r}: value is not valid YAML: {err}") from err
+        value = load_yaml(raw, error=scenario_error) if raw.strip() else None
+    except ScenarioError as err:
+        raise ScenarioError(f"--set {text!r}: value: {err}") from None
     return parts, value
 
 
