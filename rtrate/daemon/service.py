@@ -436,7 +436,14 @@ class Service:
 
     # -- reload -------------------------------------------------------------------------
     def reload(self) -> bool:
-        """SIGHUP: re-read the config; keep the running one if the new one is invalid."""
+        """SIGHUP: re-read the config; keep the running one if the new one is invalid.
+
+        Whatever the file holds, a failed reload is logged at error level and counted, and
+        the daemon goes on with its running config, pipeline and bus: a bad config on
+        SIGHUP never ends the daemon (under systemd that would be a restart loop, since
+        only exit 78 stops restarts). The loader's bounded read and alias budget keep the
+        build itself bounded in time and memory.
+        """
         self.notifier.reloading()
         try:
             ok = self._reload()
@@ -450,11 +457,18 @@ class Service:
             return False
         try:
             config, pipeline = self._build()
-        except (ConfigError, DbcError) as err:
-            self.stats.reload_failures += 1
-            log.error("reload rejected, keeping the running configuration: %s", err)
+        except Exception as err:  # noqa: BLE001 - nothing in a config file may end the daemon
+            self._reload_rejected(err)
             return False
         return self._apply(config, pipeline)
+
+    def _reload_rejected(self, err: BaseException) -> None:
+        """Log (at error level) and count a reload that could not be built."""
+        self.stats.reload_failures += 1
+        if isinstance(err, (ConfigError, DbcError)):
+            log.error("reload rejected, keeping the running configuration: %s", err)
+        else:  # a bug the loader should have turned into a ConfigError: keep the traceback
+            log.error("reload failed, keeping the running configuration: %r", err, exc_info=err)
 
     def _build(self) -> tuple[Config, Pipeline]:
         assert self._load_config is not None
@@ -491,12 +505,8 @@ class Service:
         sys.setswitchinterval(self._switch_interval)
         result, self._reload_result = self._reload_result, None
         try:
-            if isinstance(result, (ConfigError, DbcError)):
-                self.stats.reload_failures += 1
-                log.error("reload rejected, keeping the running configuration: %s", result)
-            elif isinstance(result, BaseException):
-                self.stats.reload_failures += 1
-                log.error("reload failed, keeping the running configuration: %r", result)
+            if isinstance(result, BaseException):
+                self._reload_rejected(result)
             elif result is not None:
                 self._apply(*result)
         finally:
