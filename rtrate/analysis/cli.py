@@ -6,29 +6,36 @@ import argparse
 import json
 from pathlib import Path
 
-from rtrate.config.args import add_config_argument, config_from_args
+from rtrate.config.args import add_config_argument, config_from_args, real_in
+
+# the range of device.max_rate_pa_s and of RATE_DpDt, in kPa/s
+MAX_RATE_KPA_S = real_in(1.0, 32000.0, "kPa/s")
+MASK_MS = real_in(0.0, 1000.0, "ms")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the analysis subcommands; each imports its module only when run."""
     p = sub.add_parser("design", help="device design figures and limits (paper §2.2)")
     add_config_argument(p)
-    p.add_argument("--max-rate", type=float, metavar="KPA_S", help="maximum rate to check, kPa/s")
+    p.add_argument("--max-rate", type=MAX_RATE_KPA_S, metavar="KPA_S",
+                   help="maximum rate to check, kPa/s (1 to 32000; default: the config's)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=run_design)
 
     p = sub.add_parser("evaluate", help="accuracy of a replay CSV against a simulator truth CSV")
     p.add_argument("replay_csv", type=Path, metavar="REPLAY.csv")
     p.add_argument("truth_csv", type=Path, metavar="TRUTH.csv")
-    p.add_argument("--mask-ms", type=float, default=5.0,
-                   help="leave out this long after each valve switch in the masked figures")
+    p.add_argument("--mask-ms", type=MASK_MS, default=5.0,
+                   help="leave out this long after each valve switch in the masked figures "
+                        "(0 to 1000 ms, default 5)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run_evaluate)
 
     p = sub.add_parser("plot", help="plot a replay CSV against a simulator truth CSV (PNG)")
     p.add_argument("replay_csv", type=Path, metavar="REPLAY.csv")
     p.add_argument("truth_csv", type=Path, metavar="TRUTH.csv")
-    p.add_argument("--output", "-o", type=Path, required=True, metavar="OUT.png")
+    p.add_argument("--output", "-o", type=Path, required=True, metavar="OUT.png",
+                   help="image to write (.png, .svg, .pdf, ...); its directory must exist")
     p.add_argument("--title", default=None)
     p.set_defaults(func=run_plot)
 

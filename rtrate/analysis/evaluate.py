@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -47,6 +48,7 @@ class Accuracy:
     p99_masked_pct: float
     peak_rate_kpa_s: float
     pressure_rms_kpa: float
+    mask_ms: float = 5.0  # what the masked figures leave out after each valve switch
 
     def to_dict(self) -> dict[str, float]:
         """JSON-ready figures."""
@@ -57,7 +59,7 @@ class Accuracy:
         return (
             f"accuracy against truth (peak |dp_b/dt| = {self.peak_rate_kpa_s:.0f} kPa/s):\n"
             f"  RMS error      {self.rms_pct:6.2f} % of peak   ({self.rms_masked_pct:.2f} % "
-            f"without the 5 ms after valve switching)\n"
+            f"without the {self.mask_ms:g} ms after valve switching)\n"
             f"  p99 |error|    {self.p99_pct:6.2f} % of peak   ({self.p99_masked_pct:.2f} % masked)\n"
             f"  max |error|    {self.max_pct:6.2f} % of peak\n"
             f"  pressure RMS   {self.pressure_rms_kpa:6.3f} kPa\n"
@@ -65,26 +67,68 @@ class Accuracy:
         )
 
 
+_TRUTH_COLUMNS = ("t_s", "dpb_dt_pa_s", "dpi_dt_pa_s", "p_b_pa", "theta_i_k")
+
+
 def load_truth(truth_csv: Path) -> Truth:
-    """Read a truth CSV written by `rtrate simulate` and its ``.meta.json`` sidecar."""
+    """Read a truth CSV written by `rtrate simulate` and its ``.meta.json`` sidecar.
+
+    RtrateError naming the file (and line) for an unreadable or empty file, a missing
+    column, a row that is not finite numbers, times that do not increase, a bad sidecar.
+    """
+    columns: list[list[float]] = [[] for _ in _TRUTH_COLUMNS]
     try:
-        data = np.genfromtxt(truth_csv, delimiter=",", names=True)
-    except (OSError, ValueError) as err:
+        with truth_csv.open(newline="", encoding="utf-8") as fh:
+            reader = csv.reader(fh)
+            header = [name.strip() for name in next(reader, [])]
+            if not header:
+                raise RtrateError(f"{truth_csv}: empty file (expected a truth CSV written by "
+                                  f"rtrate simulate, with columns {', '.join(_TRUTH_COLUMNS)})")
+            missing = [n for n in _TRUTH_COLUMNS if n not in header]
+            if missing:
+                raise RtrateError(f"{truth_csv}: truth CSV lacks column(s) {', '.join(missing)}")
+            where = [header.index(n) for n in _TRUTH_COLUMNS]
+            for row in reader:
+                if not row:
+                    continue
+                try:
+                    values = [float(row[i]) for i in where]
+                except (IndexError, ValueError):
+                    values = []
+                if len(values) != len(where) or not all(map(math.isfinite, values)):
+                    raise RtrateError(f"{truth_csv}:{reader.line_num}: expected finite numbers in "
+                                      f"{', '.join(_TRUTH_COLUMNS)}, got {','.join(row)[:80]!r}")
+                if columns[0] and values[0] <= columns[0][-1]:
+                    raise RtrateError(f"{truth_csv}:{reader.line_num}: t_s {values[0]!r} does not "
+                                      f"increase (previous row {columns[0][-1]!r})")
+                for column, value in zip(columns, values):
+                    column.append(value)
+    except OSError as err:
+        raise RtrateError(f"{truth_csv}: cannot read truth CSV: {err.strerror or err}") from err
+    except (UnicodeDecodeError, csv.Error) as err:
         raise RtrateError(f"{truth_csv}: cannot read truth CSV: {err}") from err
-    needed = ("t_s", "dpb_dt_pa_s", "dpi_dt_pa_s", "p_b_pa", "theta_i_k")
-    names = data.dtype.names or ()
-    missing = [n for n in needed if n not in names]
-    if missing:
-        raise RtrateError(f"{truth_csv}: truth CSV lacks column(s) {', '.join(missing)}")
+    if not columns[0]:
+        raise RtrateError(f"{truth_csv}: truth CSV has a header but no data rows")
+    t_s, dpb, dpi, p_b, theta = (np.asarray(c, dtype=float) for c in columns)
+    return Truth(t_s, dpb, dpi, p_b, theta, _switch_times(truth_csv))
+
+
+def _switch_times(truth_csv: Path) -> np.ndarray:
+    """The valve switching instants of the truth's sidecar (none without one)."""
     meta_path = truth_csv.with_name(truth_csv.stem + ".meta.json")
-    switches: list[float] = []
-    if meta_path.exists():
-        meta = json.loads(meta_path.read_text())
-        switches = [float(s["t_s"]) for s in meta.get("valve_switches", [])]
-    return Truth(
-        data["t_s"], data["dpb_dt_pa_s"], data["dpi_dt_pa_s"], data["p_b_pa"], data["theta_i_k"],
-        np.asarray(switches, dtype=float),
-    )
+    if not meta_path.exists():
+        return np.zeros(0)
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        switches = sorted(float(s["t_s"]) for s in meta.get("valve_switches", []))
+    except OSError as err:
+        raise RtrateError(f"{meta_path}: cannot read the truth's sidecar: {err.strerror}") from err
+    except (ValueError, TypeError, KeyError, AttributeError) as err:
+        raise RtrateError(f"{meta_path}: not a truth sidecar of rtrate simulate (expected "
+                          f"valve_switches: [{{t_s: ...}}, ...]): {err!r}") from err
+    if not all(map(math.isfinite, switches)):
+        raise RtrateError(f"{meta_path}: valve_switches: expected finite times")
+    return np.asarray(switches, dtype=float)
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,7 +168,9 @@ def switch_mask(t_s: np.ndarray, switch_times_s: np.ndarray, mask_s: float) -> n
 
 
 def accuracy(estimates: Estimates, truth: Truth, mask_s: float = 0.005) -> Accuracy:
-    """Error figures of ``estimates`` against ``truth``."""
+    """Error figures of ``estimates`` against ``truth`` (``mask_s``: finite, >= 0)."""
+    if not (math.isfinite(mask_s) and mask_s >= 0.0):
+        raise RtrateError(f"mask: expected a finite time >= 0 s, got {mask_s!r}")
     # the peak outside the switching transients: right at a valve switch the chamber's
     # rate spikes for a fraction of a millisecond, which is no fair scale for the error
     settled = ~switch_mask(truth.t_s, truth.switch_times_s, mask_s)
@@ -152,4 +198,5 @@ def accuracy(estimates: Estimates, truth: Truth, mask_s: float = 0.005) -> Accur
         p99_masked_pct=float(np.percentile(np.abs(err_masked), 99)),
         peak_rate_kpa_s=peak / 1e3,
         pressure_rms_kpa=float(np.sqrt(np.mean(p_err**2))) / 1e3,
+        mask_ms=mask_s * 1e3,
     )

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from rtrate.analysis.evaluate import PUBLISHED, Truth, accuracy, load_estimates, load_truth
-from rtrate.errors import RtrateError
+from rtrate.errors import RtrateError, UsageError
 
 INSTALL_HINT = "matplotlib is not installed; install the plot extra: pip install 'rtrate[plot]'"
 
@@ -29,6 +29,28 @@ def require_matplotlib() -> Any:
     except ImportError as err:
         raise RtrateError(INSTALL_HINT) from err
     return plt
+
+
+def check_figure_path(path: Path, option: str) -> None:
+    """Refuse, before any work, an image path that cannot be written.
+
+    The suffix must be a format matplotlib writes (UsageError, exit 2) and the directory
+    must exist (RtrateError, exit 1, as replay's and simulate's outputs): plots never create
+    directories.
+    """
+    try:
+        from matplotlib.backend_bases import FigureCanvasBase
+    except ImportError as err:
+        raise RtrateError(INSTALL_HINT) from err
+    formats = FigureCanvasBase.get_supported_filetypes()
+    suffix = path.suffix.lower().removeprefix(".")
+    if suffix not in formats:
+        got = f"format {suffix!r}" if suffix else "no suffix"
+        raise UsageError(f"{option} {path}: {got}; expected an image file name ending in one "
+                         f"of {', '.join('.' + f for f in sorted(formats))}")
+    if not path.parent.is_dir():
+        raise RtrateError(f"{option} {path}: cannot write: directory {path.parent} does not "
+                          "exist (create it first; plots do not create directories)")
 
 
 def _replay_columns(replay_csv: Path) -> dict[str, np.ndarray]:
@@ -57,6 +79,7 @@ def finite_difference_kpa_s(t_s: np.ndarray, p_kpa: np.ndarray) -> np.ndarray:
 def plot_comparison(replay_csv: Path, truth_csv: Path, out_png: Path, title: str | None = None) -> Path:
     """Write the comparison figure; returns its path."""
     plt = require_matplotlib()
+    check_figure_path(out_png, "--output")
     truth: Truth = load_truth(truth_csv)
     try:
         rep = _replay_columns(replay_csv)
@@ -98,7 +121,10 @@ def plot_comparison(replay_csv: Path, truth_csv: Path, out_png: Path, title: str
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
+    try:
+        fig.savefig(out_png, dpi=110)
+    except OSError as err:
+        raise RtrateError(f"{out_png}: cannot write plot: {err.strerror or err}") from err
+    finally:
+        plt.close(fig)
     return out_png

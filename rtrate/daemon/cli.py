@@ -15,6 +15,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from rtrate.config.args import seed
 from rtrate.config.model import (
     BUNDLED_CONFIG_PATH,
     DEFAULT_CONFIG_PATH,
@@ -136,7 +137,7 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
                    help="simulator scenario (default: paper)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key, e.g. --set duration_s=0.5 (repeatable)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="noise seed, 0 to 2**64 - 1 (default 0)")
     p.add_argument("--config", metavar="FILE", default=None,
                    help="rtrate configuration (default: the bundled one; the bus is replaced "
                         "by a private virtual bus)")

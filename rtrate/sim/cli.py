@@ -10,6 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from rtrate.config.args import seed
 from rtrate.errors import RtrateError, ScenarioError
 from rtrate.sim.params import DEFAULT_T0_S
 
@@ -34,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="KEY.PATH=VALUE",
                         help="override one scenario key, e.g. --set container.hs_w_k=2.24 "
                              "(value parsed as YAML; repeatable)")
-    parser.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    parser.add_argument("--seed", type=seed, default=0, help="noise seed, 0 to 2**64 - 1 (default 0)")
     parser.add_argument("--output", type=Path, metavar="OUT.log",
                         help="candump -L log to write")
     parser.add_argument("--truth", type=Path, metavar="TRUTH.csv",
@@ -71,8 +72,12 @@ def run(args: argparse.Namespace) -> int:
     if args.output is None or args.truth is None:
         raise ScenarioError("rtrate simulate: --output OUT.log and --truth TRUTH.csv are "
                             "required (or use --list-scenarios / --dump-scenario)")
-    if args.t0 < 0.0:
-        raise ScenarioError(f"--t0: expected a timestamp >= 0 s, got {args.t0!r}")
+    if not 0.0 <= args.t0 < 1e11:
+        raise ScenarioError(f"--t0: expected a timestamp from 0 to 1e11 s, got {args.t0!r}")
+    if args.plot is not None:  # before the simulation, not after it
+        from rtrate.analysis.plotting import check_figure_path
+
+        check_figure_path(args.plot, "--plot")
     from rtrate.sim.output import meta_path_for, write_log, write_truth_csv, write_truth_meta
     from rtrate.sim.simulation import settled_mask, simulate
 
