@@ -331,6 +331,30 @@ def test_markers(db: Database, status: RateStatus, marker: int) -> None:
         assert layout.signal(name).raw(data) == raw
 
 
+@pytest.mark.parametrize(("status", "marker_name"), [
+    (RateStatus.NOT_AVAILABLE, "NO_ESTIMATE"), (RateStatus.INITIALISING, "NO_ESTIMATE"),
+    (RateStatus.INVALID_INPUT, "INVALID"),
+])
+def test_the_dbc_names_the_markers_so_cantools_shows_them(
+        db: Database, status: RateStatus, marker_name: str) -> None:
+    message = db.get_message_by_name("BRAKE_RATE")
+    decoded = message.decode(rate_encoder(db).encode(123.0, 456.0, status, None))
+    assert str(decoded["RATE_DpDt"]) == str(decoded["RATE_Pressure"]) == marker_name
+    assert str(decoded["RATE_Temperature"]) == "NOT_AVAILABLE"
+    assert str(decoded["RATE_Status"]) == status.name
+    # the value tables hold exactly the J1939 markers (CAN-MATRIX.md), nothing in the range
+    def table(name: str) -> dict[int, str]:
+        return {raw: str(label) for raw, label in message.get_signal_by_name(name).choices.items()}
+    assert table("RATE_DpDt") == table("RATE_Pressure") == {0xFFFF: "NO_ESTIMATE", 0xFE00: "INVALID"}
+    assert table("RATE_Temperature") == {0xFF: "NOT_AVAILABLE", 0xFE: "ERROR"}
+    for name in ("RATE_DpDt", "RATE_Pressure", "RATE_Temperature"):
+        signal = compile_message(db, "BRAKE_RATE").signal(name)
+        assert all(raw > signal.raw_max for raw in message.get_signal_by_name(name).choices)
+    valid = message.decode(rate_encoder(db).encode(-32000.0, 1285.1, RateStatus.VALID, 210.0))
+    assert (valid["RATE_DpDt"], valid["RATE_Pressure"], valid["RATE_Temperature"]) == (
+        -32000, pytest.approx(1285.1), 210)
+
+
 def test_saturation_is_reported(db: Database) -> None:
     message = db.get_message_by_name("BRAKE_RATE")
     encoder = rate_encoder(db)
