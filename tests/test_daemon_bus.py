@@ -65,7 +65,7 @@ def test_the_errno_is_found_through_the_exception_chain() -> None:
 
 
 def test_filters_are_exact_extended_matches_of_the_configured_inputs(tmp_path: Path) -> None:
-    config = make_config(tmp_path, interface="socketcan")
+    config = make_config(tmp_path, "can7", interface="socketcan")  # a Linux interface name
     settings = BusSettings.from_config(config, sensor_ids(Pipeline(config)))
     assert settings.filters() == [
         {"can_id": PI_ID, "can_mask": 0x1FFFFFFF, "extended": True},
@@ -83,7 +83,7 @@ def test_the_temperature_input_is_filtered_in_when_enabled(tmp_path: Path) -> No
 
 
 def test_bus_arguments_are_explicit_and_never_read_canrc(tmp_path: Path) -> None:
-    config = make_config(tmp_path, interface="socketcan",
+    config = make_config(tmp_path, "can7", interface="socketcan",
                          extra={"bitrate: null": "bitrate: 500000"})
     kwargs = BusSettings.from_config(config, [(PI_ID, True)]).bus_kwargs()
     assert kwargs["ignore_config"] is True and kwargs["interface"] == "socketcan"
