@@ -197,3 +197,12 @@ def test_every_number_key_at_its_limits_runs_the_kalman_pipeline(monkeypatch: py
                 pipeline.process(frame)
             ran += 1
     assert ran >= 100
+
+
+def test_a_dbc_given_on_the_command_line_is_named_by_its_option(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = write_candump(stream(0.01, lambda t: 200.0, lambda t: 1.0), tmp_path / "in.log")
+    assert cli.main(["calibrate", str(log), "--reference", str(log), "--reference-signal",
+                     "PI_SENSOR.PI_Pressure", "--reference-dbc", "/dev/zero"]) == cli.EXIT_CONFIG
+    assert ("DBC error: --reference-dbc: /dev/zero: cannot read the DBC file: larger than 4 MiB"
+            in capsys.readouterr().err)

@@ -224,7 +224,9 @@ def read_reference(path: Path, config: Config, *, message: str | None = None,
         raise CalibrationError(
             f"{path}: not a reference CSV (expected a header with t_s and p_b_pa or p_b_kpa); "
             "for a CAN log name the reference with --reference-signal MESSAGE.SIGNAL")
-    return _reference_log(path, dbc or config.can.dbc_path, message, signal)
+    if dbc is None:
+        return _reference_log(path, config.can.dbc_path, message, signal, "can.dbc")
+    return _reference_log(path, dbc, message, signal, "--reference-dbc")
 
 
 def _csv_header(path: Path) -> list[str] | None:
@@ -267,10 +269,11 @@ def _reference_csv(path: Path, header: list[str]) -> SampleSeries:
     return SampleSeries(t_arr[order], np.asarray(ps)[order])
 
 
-def _reference_log(path: Path, dbc_path: Path, message_name: str, signal_name: str) -> SampleSeries:
+def _reference_log(path: Path, dbc_path: Path, message_name: str, signal_name: str,
+                   dbc_key: str) -> SampleSeries:
     from rtrate.matrix.layout import UnitKind, si_conversion
 
-    db = load_dbc(dbc_path)
+    db = load_dbc(dbc_path, key=dbc_key)
     try:
         message = db.get_message_by_name(message_name)
     except KeyError:
