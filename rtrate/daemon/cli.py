@@ -15,15 +15,16 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from rtrate.config.args import seed
 from rtrate.config.model import (
     BUNDLED_CONFIG_PATH,
     DEFAULT_CONFIG_PATH,
     ESTIMATORS,
     LOG_LEVELS,
     Config,
+    check_channel,
     load_config,
 )
-from rtrate.errors import ConfigError
 
 # syslog priorities for journald's "<N>" line prefixes (sd-daemon(3))
 _SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
@@ -89,9 +90,8 @@ def _loader(path: Path, channel: str | None) -> Config:
     config = load_config(path)
     if channel is None:
         return config
-    if not channel or channel.split() != [channel]:
-        raise ConfigError("--channel", f"expected an interface name without spaces, got {channel!r}")
-    return replace(config, can=replace(config.can, channel=channel))
+    checked = check_channel(channel, config.can.interface, "--channel")
+    return replace(config, can=replace(config.can, channel=checked))
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -137,7 +137,7 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
                    help="simulator scenario (default: paper)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key, e.g. --set duration_s=0.5 (repeatable)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="noise seed, 0 to 2**64 - 1 (default 0)")
     p.add_argument("--config", metavar="FILE", default=None,
                    help="rtrate configuration (default: the bundled one; the bus is replaced "
                         "by a private virtual bus)")
