@@ -3,7 +3,7 @@
     RtrateError
     ├── ConfigError        a config key has a wrong type, range or unit (names the key path)
     ├── DbcError           the DBC lacks a message or signal the config names, or its layout is unusable
-    ├── LogFormatError     a log line cannot be parsed (names the file and line number)
+    ├── LogFormatError     a log line cannot be parsed or a log not read (names the file and line)
     ├── ScenarioError      a simulator scenario or override is invalid (names the key)
     ├── CalibrationError   a calibration fit is impossible or ill-conditioned
     ├── BusError           the CAN bus cannot be opened or used (wraps the OS / python-can error)
@@ -34,12 +34,21 @@ class DbcError(RtrateError):
 
 
 class LogFormatError(RtrateError):
-    """A log line could not be parsed; ``line_number`` is 1-based."""
+    """A log line could not be parsed or a log not read; ``line_number`` is 1-based (0: the
+    file as a whole), counting lines or, with ``unit="record"``, a binary log's records."""
 
-    def __init__(self, source: str, line_number: int, message: str) -> None:
-        super().__init__(f"{source}:{line_number}: {message}")
+    def __init__(self, source: str, line_number: int, message: str, *, unit: str = "line") -> None:
+        if line_number == 0:
+            where = source
+        elif unit == "line":
+            where = f"{source}:{line_number}"
+        else:
+            where = f"{source}: {unit} {line_number}"
+        super().__init__(f"{where}: {message}")
         self.source = source
         self.line_number = line_number
+        self.unit = unit
+        self.detail = message
 
 
 class ScenarioError(RtrateError):

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rtrate.errors import LogFormatError, RtrateError
-from rtrate.logs.candump import _Bad, _parse_full, parse_line
+from rtrate.logs.candump import Marker, _Bad, _parse_full, parse_line
 from rtrate.logs.files import (
     BadLine,
     CandumpWriter,
@@ -137,14 +137,14 @@ def test_blank_and_comment_lines_are_ignored(line: str) -> None:
 
 
 @pytest.mark.parametrize(
-    ("line", "count"),
+    ("line", "count", "interface"),
     [
-        ("DROPCOUNT: dropped 3 CAN frames on 'can0' socket (total drops 7)", 3),
-        ("DROPCOUNT: dropped 1 CAN frame on 'any' socket (total drops 1)\r\n", 1),
+        ("DROPCOUNT: dropped 3 CAN frames on 'can0' socket (total drops 7)", 3, "can0"),
+        ("DROPCOUNT: dropped 1 CAN frame on 'any' socket (total drops 1)\r\n", 1, "any"),
     ],
 )
-def test_dropcount_lines(line: str, count: int) -> None:
-    assert parse_candump_line(line, 9) == DropCount(9, count)
+def test_dropcount_lines(line: str, count: int, interface: str) -> None:
+    assert parse_candump_line(line, 9) == DropCount(9, count, interface)
 
 
 MIXED = """\
@@ -168,7 +168,7 @@ def test_mixed_file_counts_every_line_type(tmp_path: Path) -> None:
     kinds = [type(item).__name__ for item in items]
     assert kinds == ["CanFrame", "DropCount", "CanFrame", "CanFrame", "CanFrame", "BadLine",
                      "DropCount", "CanFrame"]
-    assert items[1] == DropCount(4, 2)
+    assert items[1] == DropCount(4, 2, "can0")
     assert isinstance(items[5], BadLine) and items[5].line_number == 8
     assert reader.stats == LogStats(lines=10, frames=5, bad_lines=1, dropcount_total=7,
                                     ignored_lines=2)
@@ -179,8 +179,8 @@ def test_mixed_file_counts_every_line_type(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("line", "reason"),
     [
-        ("garbage", "expected a frame line"),
-        ("1700000000.000400 can0 123#00", "expected a frame line"),
+        ("garbage", "expected a candump -L frame line"),
+        ("1700000000.000400 can0 123#00", "expected a candump -L frame line"),
         ("(1700000000.000400 can0 123#00", "timestamp"),
         ("(abc) can0 123#00", "timestamp '(abc)'"),
         ("(nan) can0 123#00", "timestamp"),
@@ -274,8 +274,8 @@ def test_id_filter_keeps_error_frames_and_odd_lines(tmp_path: Path) -> None:
     assert [(f.arbitration_id, f.is_error_frame) for f in frames] == [
         (0x80, True), (0x124, False), (0x124, False), (0x124, False)]
     bad = [i for i in items if isinstance(i, BadLine)]
-    assert [b.line_number for b in bad] == [7]  # line 6 has a filtered-out id: skipped
-    assert reader.stats == LogStats(lines=9, frames=4, skipped_by_filter=3, bad_lines=1,
+    assert [b.line_number for b in bad] == [6, 7]  # malformed whatever the id
+    assert reader.stats == LogStats(lines=9, frames=4, skipped_by_filter=2, bad_lines=2,
                                     dropcount_total=1)
 
 
@@ -299,7 +299,7 @@ def test_id_filter_empty_set_skips_all_but_error_frames() -> None:
          "(0000000001.500000) can0 123##0000102030405060708090A0B"),
         (frame(is_error_frame=True, arbitration_id=0x80, is_extended_id=True, data=bytes(8)),
          "(0000000001.500000) can0 20000080#0000000000000000"),
-        (frame(channel="vcan1", timestamp_s=12345678901.25), "(12345678901.250000) vcan1 123#"),
+        (frame(channel="vcan1", timestamp_s=7258118399.25), "(7258118399.250000) vcan1 123#"),
     ],
 )
 def test_format_candump_line(value: CanFrame, line: str) -> None:
@@ -324,6 +324,8 @@ def test_format_candump_line(value: CanFrame, line: str) -> None:
         (frame(timestamp_s=-1.0), "timestamp"),
         (frame(timestamp_s=float("nan")), "timestamp"),
         (frame(timestamp_s=float("inf")), "timestamp"),
+        (frame(timestamp_s=7258118400.0), "1970 to 2200"),
+        (frame(timestamp_s=2.0**47), "1970 to 2200"),
     ],
 )
 def test_format_rejects_frames_candump_cannot_hold(value: CanFrame, problem: str) -> None:
@@ -395,7 +397,7 @@ def test_mf4_without_asammdf_is_a_clear_error(tmp_path: Path) -> None:
         pytest.skip("asammdf is installed, so .mf4 files are readable")
     path = write_log(tmp_path, "not mdf", "capture.mf4")
     with pytest.raises(LogFormatError, match="cannot read as '.mf4'.*asammdf"):
-        LogReader(path)
+        list(LogReader(path))
 
 
 def test_progress_counts_bytes(tmp_path: Path) -> None:
@@ -491,10 +493,11 @@ def test_python_can_fd_remote_error_frames(tmp_path: Path) -> None:
     write_python_can(path, msgs)
     items = [i for i in iter_log(path) if isinstance(i, CanFrame)]
     assert [i.timestamp_s for i in items] == pytest.approx([t0, t0 + 1, t0 + 2])
+    # channels as the BLF numbers them: python-can's 0 is the file's (and Vector's) 1
     assert [i._replace(timestamp_s=0.0) for i in items] == [
-        CanFrame(0.0, 0x124, b"", False, "can1", is_remote_frame=True),
-        CanFrame(0.0, 0x125, bytes(range(12)), False, "can0", is_fd=True),
-        CanFrame(0.0, 0, b"", True, "can0", is_error_frame=True),
+        CanFrame(0.0, 0x124, b"", False, "2", is_remote_frame=True),
+        CanFrame(0.0, 0x125, bytes(range(12)), False, "1", is_fd=True),
+        CanFrame(0.0, 0, b"", True, "1", is_error_frame=True),
     ]
 
 
@@ -515,21 +518,22 @@ def test_csv_fd_frame_becomes_bad_line(tmp_path: Path) -> None:
     write_python_can(path, msgs)
     items = list(iter_log(path))
     assert isinstance(items[0], CanFrame)
-    assert isinstance(items[1], BadLine) and items[1].line_number == 2
-    assert "12 bytes" in items[1].reason
+    assert isinstance(items[1], BadLine) and items[1].line_number == 3  # the file's line
+    assert "12 bytes" in items[1].reason and items[1].where().endswith("capture.csv:3")
 
 
 def test_not_a_blf_file_is_a_log_format_error(tmp_path: Path) -> None:
     path = write_log(tmp_path, "this is not a BLF file" * 10, "capture.blf")
+    reader = LogReader(path)  # opening reads nothing: the content fails while iterating
     with pytest.raises(LogFormatError, match="cannot read as '.blf': BLFParseError"):
-        LogReader(path)
+        list(reader)
 
 
 def test_truncated_blf_is_a_log_format_error(tmp_path: Path) -> None:
     path = tmp_path / "capture.blf"
     write_python_can(path, messages() * 20)
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    with pytest.raises(LogFormatError, match="BLFReader failed"):
+    with pytest.raises(LogFormatError, match=r"record 1: python-can BLFReader stopped"):
         list(iter_log(path))
 
 
@@ -538,9 +542,11 @@ def test_asc_bad_hex_is_a_log_format_error(tmp_path: Path) -> None:
     write_python_can(path, messages())
     text = path.read_text().replace("Rx   d 8 02 01", "Rx   d 8 0Z 01")
     path.write_text(text)
-    with pytest.raises(LogFormatError, match="ASCReader failed after 2 records") as info:
-        list(iter_log(path))
-    assert info.value.line_number == 3
+    items = []
+    with pytest.raises(LogFormatError, match="capture.asc:8: python-can ASCReader stopped") as info:
+        items.extend(iter_log(path))
+    assert info.value.line_number == 8  # the file's line, not the record's ordinal (3)
+    assert len(items) == 2  # the records before it
 
 
 # --- properties -----------------------------------------------------------------------------
@@ -571,29 +577,41 @@ def test_parser_never_raises(line: str) -> None:
         assert item.line_number == 7 and item.source == "fuzz" and item.reason
 
 
-def full_parser(line: str, id_filter: frozenset[int] | None) -> object:
+def full_parser(line: str, id_filter: frozenset[int] | None, channel: str | None = None) -> object:
     """What the full parser alone makes of ``line`` (a bad line as its reason)."""
     try:
-        item = _parse_full(line, id_filter)
+        item = _parse_full(line, id_filter, channel)
     except _Bad as bad:
         return ("bad", str(bad))
-    return DropCount(1, item) if isinstance(item, int) else item
+    return DropCount(1, item.count, item.interface) if isinstance(item, DropCount) else item
 
 
 @HYPOTHESIS
 @given(st.one_of(st.text(max_size=200), NEAR_VALID),
-       st.frozensets(st.sampled_from([0x123, 0x124, PD, 0x80]), max_size=3))
-def test_fast_paths_agree_with_the_full_parser(line: str, id_filter: frozenset[int]) -> None:
+       st.frozensets(st.sampled_from([0x123, 0x124, PD, 0x80]), max_size=3),
+       st.sampled_from([None, "can0", "vcan10", "#"]))
+def test_fast_paths_agree_with_the_full_parser(
+        line: str, id_filter: frozenset[int], channel: str | None) -> None:
     fast = parse_line(line, 1, "x", None)
     expected = full_parser(line, None)
     if isinstance(fast, BadLine):
         assert expected == ("bad", fast.reason)
     else:
         assert fast == expected
-    filtered = parse_line(line, 1, "x", id_filter)
+    filtered = parse_line(line, 1, "x", id_filter, channel)
     if isinstance(expected, CanFrame):
-        keep = expected.is_error_frame or expected.arbitration_id in id_filter
-        assert filtered == (expected if keep else full_parser(line, id_filter))
+        if channel is not None and expected.channel != channel:
+            want: object = Marker.OTHER_CHANNEL
+        elif expected.is_error_frame or expected.arbitration_id in id_filter:
+            want = expected
+        else:
+            want = Marker.SKIPPED
+        assert filtered == want
+        assert full_parser(line, id_filter, channel) == want
+    elif isinstance(fast, BadLine):  # malformed whatever its id or interface
+        assert isinstance(filtered, BadLine) and filtered.reason == fast.reason
+    else:
+        assert filtered == fast
 
 
 @st.composite

@@ -1,36 +1,45 @@
-"""Reading and writing CAN logs: candump -L text (own parser) and python-can's formats.
+"""Reading and writing CAN logs: candump text (own parser) and python-can's formats.
 
     LogReader(path)      iterable of CanFrame, BadLine and DropCount, with LogStats
     iter_log(path)       the same as a generator
     CandumpWriter(path)  listener-style writer of candump -L lines, stop() to close
 
-A ``.log``/``.candump`` file (or no suffix) is candump -L text, parsed by rtrate.logs.candump,
+A ``.log``/``.candump`` file (or no suffix) is candump text, parsed by rtrate.logs.candump,
 where the line forms and the frame conventions are described. Other suffixes (.asc, .blf,
 .csv, .trc, .mf4, .db, each optionally .gz) go to python-can's reader for that suffix
 (rtrate.logs.pycan), whose messages are converted to CanFrame by the same conventions.
+``channel`` keeps one interface's frames (error frames included; the others are counted),
 ``id_filter`` compares the bare id (standard and extended alike) and never drops error
 frames. The names of rtrate.logs.candump that readers of logs use are re-exported here.
+
+Reading is bounded: a line longer than ``max_line_bytes`` (a BLF object larger than
+pycan.MAX_OBJECT_BYTES) ends the file with LogFormatError, so a file of NUL bytes or
+/dev/zero costs a few times the cap in memory. Opening raises LogFormatError (line 0) for
+a file that cannot be opened or has no reader; everything the content does wrong is
+raised while iterating (line 0 for a file python-can cannot start to read), after the
+frames that came before it.
 """
 
 from __future__ import annotations
 
 import gzip
-import io
 import os
 import zlib
 from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Self, TextIO
+from typing import Any, Self, TextIO
 
 from can.io.generic import MessageReader
 
 from rtrate.errors import LogFormatError, RtrateError
+from rtrate.logs import pycan
 from rtrate.logs.candump import (
     CAN_EFF_MASK,
     CAN_ERR_FLAG,
     CAN_SFF_MASK,
     FD_LENGTHS,
+    TIMESTAMP_LIMIT_S,
     BadLine,
     DropCount,
     LogItem,
@@ -41,21 +50,23 @@ from rtrate.logs.candump import (
     parse_candump_line,
     parse_line,
 )
-from rtrate.logs.pycan import from_message, open_reader, reader_suffixes, reader_type
 from rtrate.values import CanFrame
 
 __all__ = [
-    "CANDUMP_SUFFIXES", "CAN_EFF_MASK", "CAN_ERR_FLAG", "CAN_SFF_MASK", "FD_LENGTHS", "BadLine",
-    "CandumpWriter", "DropCount", "LogItem", "LogReader", "LogStats", "format_candump_line",
-    "frame_problem", "iter_log", "parse_candump_line",
+    "CANDUMP_SUFFIXES", "CAN_EFF_MASK", "CAN_ERR_FLAG", "CAN_SFF_MASK", "FD_LENGTHS",
+    "MAX_LINE_BYTES", "TIMESTAMP_LIMIT_S", "BadLine", "CandumpWriter", "DropCount", "LogItem",
+    "LogReader", "LogStats", "format_candump_line", "frame_problem", "iter_log",
+    "parse_candump_line",
 ]
 
 CANDUMP_SUFFIXES = frozenset(("", ".log", ".candump"))
+MAX_LINE_BYTES = 64 * 1024  # a candump -L line of CAN XL's 2048 bytes is 4.2 kB
+_BOM = b"\xef\xbb\xbf"
 
 
 @dataclass(frozen=True, slots=True)
 class LogStats:
-    """What a reader has seen so far (python-can formats count records as lines)."""
+    """What a reader has seen so far (``lines``: candump lines, python-can's records)."""
 
     lines: int = 0
     frames: int = 0
@@ -63,50 +74,72 @@ class LogStats:
     bad_lines: int = 0
     dropcount_total: int = 0
     ignored_lines: int = 0  # blank and comment lines
+    other_channel: int = 0  # frames of other interfaces than ``channel`` (error frames too)
+
+
+class _DateNotUnderstood(Exception):
+    """Internal: python-can could not parse an ASC header date (read again, relative)."""
+
+    def __init__(self, date: str) -> None:
+        super().__init__(date)
+        self.date = date
 
 
 class LogReader:
     """A log file opened for one pass, with running :class:`LogStats` and byte progress.
 
-    ``close()`` is idempotent; ``__exit__`` and the end of iteration call it. Opening and
-    format errors raise LogFormatError with line 0 (the file as a whole).
+    ``close()`` is idempotent; ``__exit__`` and the end of iteration call it. ``unit`` is
+    "line" or (BLF, MF4, SQLite) "record"; ``position`` the current one; ``notes`` what
+    the summary should say about how the file was read.
     """
 
-    def __init__(self, path: Path | str, *, id_filter: frozenset[int] | None = None) -> None:
+    def __init__(self, path: Path | str, *, id_filter: frozenset[int] | None = None,
+                 channel: str | None = None, max_line_bytes: int = MAX_LINE_BYTES) -> None:
         self.path, self.source, self.id_filter = Path(path), str(path), id_filter
+        self.channel = channel
+        self.max_line_bytes = max(int(max_line_bytes), 16)
         suffix = self.path.suffix.lower()
         compressed = suffix == ".gz"
         if compressed:
             suffix = Path(self.path.stem).suffix.lower()
         self.log_format = "candump" if suffix in CANDUMP_SUFFIXES else suffix.lstrip(".")
         self._lines = self._frames = self._skipped = self._bad = self._drops = self._ignored = 0
+        self._other = 0
         self._started = False
         self._reader: MessageReader | None = None
-        reader_cls = None if self.log_format == "candump" else reader_type(suffix)
-        if self.log_format != "candump" and reader_cls is None:
-            supported = ", ".join(sorted({"(none)", ".candump"} | reader_suffixes()))
+        self._reader_cls = None if self.log_format == "candump" else pycan.reader_type(suffix)
+        if self.log_format != "candump" and self._reader_cls is None:
+            supported = ", ".join(sorted({"(none)", ".candump"} | pycan.reader_suffixes()))
             raise LogFormatError(self.source, 0, f"no reader for '{suffix}' files; "
                                  f"supported: {supported}, each optionally .gz")
+        binary = self._reader_cls is not None and pycan.is_binary_reader(self._reader_cls)
+        self.unit = "record" if binary else "line"
+        self.notes: list[str] = []
+        self._position = lambda: self._lines
         try:
             self._raw = open(self.path, "rb")  # noqa: SIM115 - closed in close()
             self.total_bytes: int = os.fstat(self._raw.fileno()).st_size
         except OSError as err:
             raise LogFormatError(self.source, 0, f"cannot open: {err.strerror}") from err
-        self._stream: io.BufferedIOBase = (
+        self._stream: Any = (
             gzip.GzipFile(fileobj=self._raw, mode="rb") if compressed else self._raw
         )
-        if reader_cls is not None:
-            try:
-                self._reader = open_reader(reader_cls, self._stream, self.source, self.log_format)
-            except LogFormatError:
-                self.close()
-                raise
 
     @property
     def stats(self) -> LogStats:
         """A snapshot of the counters so far."""
         return LogStats(self._lines, self._frames, self._skipped, self._bad, self._drops,
-                        self._ignored)
+                        self._ignored, self._other)
+
+    @property
+    def position(self) -> int:
+        """The number of the current line (or record, see ``unit``)."""
+        return self._position()
+
+    def where(self) -> str:
+        """The current position as a message prefix: ``file:12`` or ``file: record 12``."""
+        n = self.position
+        return f"{self.source}:{n}" if self.unit == "line" else f"{self.source}: record {n}"
 
     @property
     def bytes_read(self) -> int:
@@ -121,58 +154,158 @@ class LogReader:
             raise ValueError(f"{self.source}: a LogReader can be iterated only once")
         self._started = True
         try:
-            if self._reader is None:
+            if self._reader_cls is None:
                 yield from self._iter_candump()
             else:
-                yield from self._iter_python_can(self._reader)
+                yield from self._iter_python_can(self._reader_cls)
         finally:
             self.close()
 
     def _iter_candump(self) -> Iterator[LogItem]:
-        """The candump -L loop: decode, parse, count."""
-        source, id_filter, line_number = self.source, self.id_filter, 0
+        """The candump loop: read in blocks of the line cap, split, parse, count."""
+        source, id_filter, channel, line_number = self.source, self.id_filter, self.channel, 0
+        skipped, other = Marker.SKIPPED, Marker.OTHER_CHANNEL
         try:
-            for raw in self._stream:
-                line_number += 1
-                self._lines = line_number
-                try:
-                    item = parse_line(raw.decode("utf-8"), line_number, source, id_filter)
-                except UnicodeDecodeError:
-                    item = bad_line(source, line_number, raw.decode("utf-8", "replace"),
-                                    "line is not UTF-8 text (is this a binary file?)")
-                if item.__class__ is CanFrame:
-                    self._frames += 1
-                elif item is Marker.SKIPPED:
-                    self._skipped += 1
-                    continue
-                elif item is Marker.IGNORED:
-                    self._ignored += 1
-                    continue
-                elif isinstance(item, BadLine):
-                    self._bad += 1
-                elif isinstance(item, DropCount):
-                    self._drops += item.count
-                yield item
-        except (OSError, EOFError, zlib.error) as err:  # e.g. a truncated .gz
+            for lines in self._blocks():
+                for raw in lines:
+                    line_number += 1
+                    self._lines = line_number
+                    try:
+                        item = parse_line(raw.decode("utf-8"), line_number, source, id_filter,
+                                          channel)
+                    except UnicodeDecodeError:
+                        item = bad_line(source, line_number, raw.decode("utf-8", "replace"),
+                                        "line is not UTF-8 text (is this a binary file?)")
+                    if item.__class__ is CanFrame:
+                        self._frames += 1
+                    elif item is skipped:
+                        self._skipped += 1
+                        continue
+                    elif item is other:
+                        self._other += 1
+                        continue
+                    elif item is Marker.IGNORED:
+                        self._ignored += 1
+                        continue
+                    elif isinstance(item, BadLine):
+                        self._bad += 1
+                    elif isinstance(item, DropCount):
+                        if channel is not None and item.interface not in (channel, "any"):
+                            continue  # the kernel drops of another interface's socket
+                        self._drops += item.count
+                    yield item  # type: ignore[misc]  # the markers went on above
+        except (OSError, EOFError, zlib.error) as err:  # e.g. a truncated or not-gzip .gz
             raise LogFormatError(source, line_number + 1, f"cannot read: {err}") from err
+        except pycan.LineTooLong as err:
+            raise LogFormatError(source, line_number + 1, str(err)) from None
 
-    def _iter_python_can(self, reader: MessageReader) -> Iterator[LogItem]:
-        """Convert python-can messages; a reader failure ends the file with LogFormatError."""
-        id_filter = self.id_filter
+    def _blocks(self) -> Iterator[list[bytes]]:
+        """The file's lines, without their '\\n', in lists of one block of ``max_line_bytes``
+        each; LineTooLong for a line longer than that (memory: about two blocks)."""
+        cap, read, tail = self.max_line_bytes, self._stream.read, b""
+        first = True
+        while True:
+            block = read(cap)
+            if not block:
+                if tail:
+                    yield [tail]
+                return
+            if first:
+                block, first = block.removeprefix(_BOM), False
+            lines = (tail + block).split(b"\n") if tail else block.split(b"\n")
+            if tail and len(lines) > 1 and len(lines[0]) > cap:
+                raise pycan.LineTooLong(f"line {self._lines + 1} is longer than {cap} bytes "
+                                        "(is this a CAN log?)")
+            tail = lines.pop()
+            if len(tail) > cap:
+                raise pycan.LineTooLong(f"line {self._lines + len(lines) + 1} is longer than "
+                                        f"{cap} bytes (is this a CAN log?)")
+            yield lines
+
+    def _iter_python_can(self, reader_cls: type[Any]) -> Iterator[LogItem]:
+        """Convert python-can's messages; LogFormatError when the reader fails or the file
+        is cut short (after the frames before it)."""
         try:
-            for msg in reader:
-                self._lines += 1
-                if id_filter is None or msg.is_error_frame or msg.arbitration_id in id_filter:
-                    item = from_message(msg, self.source, self._lines)
-                    self._frames += isinstance(item, CanFrame)
-                    self._bad += isinstance(item, BadLine)
-                    yield item
-                else:
-                    self._skipped += 1
-        except Exception as err:  # third-party boundary: wrapped, never swallowed
-            raise LogFormatError(self.source, self._lines + 1, f"python-can "
-                                 f"{type(reader).__name__} failed after {self._lines} "
-                                 f"records: {type(err).__name__}: {err}") from err
+            yield from self._iter_reader(reader_cls, relative_asc=False)
+        except _DateNotUnderstood as retry:
+            # python-can parses the header date only for absolute times: read the file
+            # again with times relative to the measurement start
+            self._stream.seek(0)
+            self.notes.append(f"ASC header date {retry.date!r} not understood: times are "
+                              "relative to the measurement start")
+            yield from self._iter_reader(reader_cls, relative_asc=True)
+
+    def _iter_reader(self, reader_cls: type[Any], *, relative_asc: bool) -> Iterator[LogItem]:
+        source, fmt, unit = self.source, self.log_format, self.unit
+        file = pycan.reader_file(reader_cls, self._stream, source, self.max_line_bytes)
+        text = file if isinstance(file, pycan.TextLines) else None
+        records = 0
+
+        def where() -> tuple[int, str, str]:
+            if text is not None:
+                return text.line_number, "line", text.current
+            return records + 1, "record", ""
+
+        self._position = lambda: where()[0]
+        reader = self._reader = pycan.open_reader(reader_cls, file, source, fmt,
+                                                  relative_asc=relative_asc)
+        id_filter, channel = self.id_filter, self.channel
+        capture = pycan.WarningCapture(reader_cls, where, source)
+        pending = capture.pending
+        checked = fmt != "asc"
+        with capture:
+            try:
+                for msg in reader:
+                    records += 1
+                    self._lines = records
+                    number = records if text is None else text.line_number
+                    if not checked:
+                        checked = True
+                        problem = pycan.asc_problem(reader)
+                        if problem is not None:
+                            raise LogFormatError(source, number, problem)
+                    dropped = False
+                    if pending:
+                        dropped = any(b.unit == "line" and b.line_number == number
+                                      for b in pending)
+                        yield from self._flush(pending)
+                    if dropped:
+                        continue  # its line drew a warning: that line is the bad line
+                    if channel is not None and pycan.channel_name(msg.channel, fmt) != channel:
+                        self._other += 1
+                    elif id_filter is None or msg.is_error_frame or msg.arbitration_id in id_filter:
+                        item = pycan.from_message(msg, source, number, fmt, unit)
+                        if item.__class__ is CanFrame:
+                            self._frames += 1
+                        else:
+                            self._bad += 1
+                        yield item
+                    else:
+                        self._skipped += 1
+                yield from self._flush(pending)
+            except LogFormatError:
+                raise
+            except pycan.LineTooLong as err:
+                yield from self._flush(pending)
+                raise LogFormatError(source, 0, f"{err}; reading stopped") from None
+            except Exception as err:  # third-party boundary: wrapped, never swallowed
+                date = pycan.asc_date_failure(err) if fmt == "asc" else None
+                if date is not None and records == 0 and not relative_asc and not pending:
+                    self._reader = None
+                    reader.stop()
+                    raise _DateNotUnderstood(date) from err
+                yield from self._flush(pending)
+                raise LogFormatError(
+                    source, where()[0], f"python-can {reader_cls.__name__} stopped: "
+                    f"{type(err).__name__}: {err}{pycan.format_hint(fmt)}", unit=unit) from err
+        problem = pycan.end_problem(reader, file, fmt)
+        if problem is not None:
+            raise LogFormatError(source, 0, problem)
+
+    def _flush(self, pending: list[BadLine]) -> Iterator[BadLine]:
+        self._bad += len(pending)
+        yield from pending
+        pending.clear()
 
     def close(self) -> None:
         """Stop the python-can reader and close the file (idempotent)."""
@@ -192,10 +325,10 @@ class LogReader:
 
 
 def iter_log(
-    path: Path | str, *, id_filter: frozenset[int] | None = None
+    path: Path | str, *, id_filter: frozenset[int] | None = None, channel: str | None = None
 ) -> Generator[LogItem, None, None]:
     """Yield a log's frames, bad lines and drop counts (opened on the first next())."""
-    with LogReader(path, id_filter=id_filter) as reader:
+    with LogReader(path, id_filter=id_filter, channel=channel) as reader:
         yield from reader
 
 
