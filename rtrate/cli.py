@@ -1,14 +1,18 @@
 """The `rtrate` command line: design, replay, simulate, study, plot, run, calibration tools.
 
-Exit status: 0 success; 1 runtime error (reported, no traceback); 2 usage error;
-3 design outside limits (`rtrate design`); 4 malformed input with ``--strict``;
-78 configuration error (EX_CONFIG, the key path in the message).
+Exit status: 0 success; 1 runtime error (reported, no traceback), including an input
+that cannot be read to its end; 2 usage error; 3 design outside limits (`rtrate design`);
+4 malformed input with ``--strict`` (and never without it); 78 configuration error
+(EX_CONFIG, the key path in the message). A closed stdout (``rtrate replay ... | head``)
+ends the command quietly. Other libraries' log messages (python-can, cantools) show from
+warnings up, and all of them with ``--log-level debug``.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -49,11 +53,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `rtrate` console script."""
     parser = _build_parser()
     args = parser.parse_args(argv)
-    level = args.log_level or "info"
-    logging.basicConfig(
-        level=getattr(logging, level.upper()), stream=sys.stderr,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    _configure_logging(args.log_level or "info")
     try:
         return int(args.func(args))
     except ConfigError as err:
@@ -65,23 +65,44 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as err:
         print(f"rtrate: usage error: {err}", file=sys.stderr)
         return EXIT_USAGE
-    except LogFormatError as err:
-        if err.line_number == 0:  # the file as a whole: missing, unreadable, unknown format
-            print(f"rtrate: error: {err}", file=sys.stderr)
-            return EXIT_ERROR
-        print(f"rtrate: malformed input: {err}", file=sys.stderr)
-        return EXIT_STRICT
+    except LogFormatError as err:  # an input that cannot be read: never exit 4 (only --strict's)
+        print(f"rtrate: error: {err}", file=sys.stderr)
+        return EXIT_ERROR
     except RtrateError as err:
         print(f"rtrate: error: {err}", file=sys.stderr)
         return EXIT_ERROR
+    except BrokenPipeError:  # before OSError, its base: the reader of stdout went away
+        _quiet_stdout()
+        return EXIT_OK
     except OSError as err:
         where = f" {err.filename}" if err.filename else ""
         print(f"rtrate: error:{where}: {err.strerror or err}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
         return 130
-    except BrokenPipeError:
-        return EXIT_OK
+
+
+def _configure_logging(level: str) -> None:
+    """rtrate's own loggers at ``level``; other libraries' from warnings up unless debug."""
+    logging.basicConfig(
+        level=getattr(logging, level.upper()), stream=sys.stderr,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    chosen = getattr(logging, level.upper())
+    third_party = chosen if level == "debug" else max(chosen, logging.WARNING)
+    for name in ("can", "cantools", "asammdf"):
+        logging.getLogger(name).setLevel(third_party)
+
+
+def _quiet_stdout() -> None:
+    """After a broken pipe: stdout to /dev/null, so that the interpreter's final flush
+    does not fail a second time ('Exception ignored ... BrokenPipeError', exit 120)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # stdout is no file descriptor (tests, embedding)
+        pass
 
 
 if __name__ == "__main__":  # pragma: no cover

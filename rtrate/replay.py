@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from collections import Counter
@@ -13,37 +14,59 @@ from typing import TextIO
 from rtrate.config.args import add_config_argument, config_from_args
 from rtrate.config.model import Config
 from rtrate.errors import LogFormatError, UsageError
-from rtrate.logs.files import BadLine, CandumpWriter, DropCount, LogReader
+from rtrate.logs.files import (
+    MAX_LINE_BYTES,
+    TIMESTAMP_LIMIT_S,
+    BadLine,
+    CandumpWriter,
+    DropCount,
+    LogReader,
+)
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame, RateStatus
 
 CSV_HEADER = "t_s,p_i_kpa,p_d_kpa,p_b_kpa,dpdt_kpa_s,temperature_c,status\n"
 _MAX_REPORTED_BAD_LINES = 20
+EXIT_INPUT_STOPPED = 1  # reading ended before the end of the input (rtrate.cli.EXIT_ERROR)
+EXIT_STRICT = 4  # malformed input under --strict (rtrate.cli.EXIT_STRICT)
+_BEFORE_ANY = -math.inf
 
 
 @dataclass(slots=True)
 class ReplaySummary:
-    """What a replay read, rejected and produced."""
+    """What a replay read, rejected and produced, and why its reading stopped if it did."""
 
     input_path: str
     estimator: str
-    frames_read: int = 0
+    channel: str = ""
+    channel_reason: str = ""
+    frames_read: int = 0  # frames of the replayed channel, every id
+    other_channels: int = 0  # frames of other channels (error frames too): not replayed
     sensor_frames: int = 0
     accepted: int = 0
     bad_lines: int = 0
     dropped_by_kernel: int = 0
+    clock_resets: int = 0
+    first_clock_reset: str = ""
     rejections: dict[str, int] = field(default_factory=dict)
     outputs_by_status: dict[str, int] = field(default_factory=dict)
     bad_line_reports: list[str] = field(default_factory=list)
     diag_frames: int = 0
+    notes: list[str] = field(default_factory=list)
+    stopped: str | None = None  # why reading ended before the input's end (None: it did not)
+    strict_stop: bool = False  # stopped by --strict on a malformed line
 
     def format(self) -> str:
         """Multi-line human summary."""
         lines = [
             f"replay of {self.input_path} with the {self.estimator} estimator",
+            f"  channel            {self.channel} ({self.channel_reason})",
             f"  frames read        {self.frames_read}",
+            f"  other channels     {self.other_channels} (not replayed)",
             f"  sensor frames      {self.sensor_frames} ({self.accepted} accepted)",
             f"  malformed lines    {self.bad_lines}",
+            f"  clock resets       {self.clock_resets}"
+            + (f" (the first {self.first_clock_reset})" if self.first_clock_reset else ""),
         ]
         if self.dropped_by_kernel:
             lines.append(f"  kernel drops       {self.dropped_by_kernel} (DROPCOUNT lines)")
@@ -57,7 +80,91 @@ class ReplaySummary:
             lines.append(f"  bad line: {report}")
         if self.bad_lines > len(self.bad_line_reports):
             lines.append(f"  ... and {self.bad_lines - len(self.bad_line_reports)} more bad lines")
+        lines += [f"  note: {note}" for note in self.notes]
+        if self.stopped is None:
+            lines.append("  reading            to the end of the input")
+        elif self.strict_stop:
+            lines.append("  reading stopped    by --strict at the first malformed line")
+        else:
+            lines.append(f"  reading stopped    {self.stopped}")
         return "\n".join(lines)
+
+
+class _ClockResets:
+    """Counts the frames that restart the output clock: a step forward beyond
+    ``timing.timestamp_jump_s`` or back beyond ``timing.max_skew_s`` (rtrate.pipeline.clock)."""
+
+    __slots__ = ("_reader", "count", "first")
+
+    def __init__(self, reader: LogReader) -> None:
+        self.count = 0
+        self.first = ""
+        self._reader = reader
+
+    def note(self, t_s: float, last_s: float) -> None:
+        if last_s == _BEFORE_ANY:  # the first frame starts the clock
+            return
+        self.count += 1
+        if not self.first:
+            self.first = (f"at {self._reader.where()}: {t_s:.6f} s after {last_s:.6f} s")
+
+
+def check_start(start_s: float | None) -> None:
+    """UsageError unless ``start_s`` (``--start``) is None or a time in the logs' range."""
+    if start_s is not None and not 0.0 <= start_s < TIMESTAMP_LIMIT_S:
+        raise UsageError(f"--start {start_s!r}: expected seconds since 1970 below "
+                         f"{TIMESTAMP_LIMIT_S:.0f} (the year 2200), as the logs' timestamps")
+
+
+def choose_channel(
+    input_path: Path, config_channel: str, sensor_ids: frozenset[int], requested: str | None,
+    *, max_line_bytes: int = MAX_LINE_BYTES,
+) -> tuple[str, str]:
+    """The channel to replay and why: ``requested`` (``--channel``); else the config's
+    ``can.channel`` if the log has a frame on it; else the one channel that carries the
+    sensor ids; else the log's only channel. UsageError (exit 2) when that leaves a choice,
+    naming each channel with its sensor-frame count.
+
+    Finding the log's channels reads it until a frame of the config's channel, so a log
+    without one is read twice. A line or read that fails here is reported by the replay.
+    """
+    if requested is not None:
+        if not requested or requested.split() != [requested]:
+            raise UsageError(f"--channel {requested!r}: expected an interface name such as "
+                             "can0, or a channel number of an .asc/.blf/.trc file such as 1")
+        return requested, "--channel"
+    frames: Counter[str] = Counter()
+    sensor: Counter[str] = Counter()
+    with LogReader(input_path, max_line_bytes=max_line_bytes) as reader:
+        try:
+            for item in reader:
+                if item.__class__ is CanFrame:
+                    channel = item.channel
+                    if channel == config_channel:
+                        return config_channel, "the config's can.channel"
+                    frames[channel] += 1
+                    if not item.is_error_frame and item.arbitration_id in sensor_ids:
+                        sensor[channel] += 1
+        except LogFormatError:
+            pass  # the replay itself stops there and says why
+    carriers = [name for name in frames if sensor[name]]
+    if len(carriers) == 1:
+        return carriers[0], "the only channel with sensor frames"
+    if not carriers and len(frames) <= 1:
+        if frames:
+            return next(iter(frames)), "the log's only channel"
+        return config_channel, "the config's can.channel; the log has no frames"
+    ids = ", ".join(f"{i:X}" for i in sorted(sensor_ids))
+    listing = ", ".join(f"{name} ({sensor[name]} sensor frames)"
+                        for name in sorted(frames, key=_channel_order))
+    what = ("carries the sensor ids on more than one channel" if carriers
+            else f"has no frame with a sensor id ({ids}) on any channel")
+    raise UsageError(f"{input_path} {what}, and none is the config's can.channel "
+                     f"'{config_channel}'; choose one with --channel: {listing}")
+
+
+def _channel_order(name: str) -> tuple[bool, int, str]:
+    return (not name.isdigit(), int(name) if name.isdigit() else 0, name)
 
 
 def replay(
@@ -69,58 +176,87 @@ def replay(
     strict: bool = False,
     progress: TextIO | None = None,
     start_s: float | None = None,
+    channel: str | None = None,
+    max_line_bytes: int = MAX_LINE_BYTES,
 ) -> ReplaySummary:
     """Run ``config``'s pipeline over a log; write the frames rtrate would send and a CSV.
 
-    Only the configured sensor ids (and error frames) reach the pipeline, as the live
-    daemon's kernel filters let only those through; ``start_s`` starts the output clock
-    as the daemon's start did (default: the first frame's timestamp). Raises
-    LogFormatError on the first malformed line when ``strict``.
+    Only one channel's frames reach the pipeline (:func:`choose_channel`), and of those
+    only the configured sensor ids and error frames, as the live daemon's kernel filters
+    let only those through; ``start_s`` starts the output clock as the daemon's start did
+    (default: the first frame's timestamp). Reading stops at the first malformed line
+    when ``strict``, and wherever the input cannot be read further: ``stopped`` in the
+    summary says where and why. The outputs are kept, complete for what was read, unless
+    ``strict`` stopped it or it failed. UsageError for an output that is the input, an
+    out-of-range ``start_s`` or an ambiguous channel; LogFormatError (line 0) for an input
+    that cannot be opened.
     """
     _refuse_overwriting(input_path, {"--output": output, "--csv": csv_path})
+    check_start(start_s)
     pipeline = Pipeline(config)
     sensor_ids = frozenset(
         pipeline.decoder.decoder(q).layout.frame_id for q in pipeline.decoder.quantities
     )
-    summary = ReplaySummary(str(input_path), pipeline.estimator.name)
+    chosen, why = choose_channel(input_path, config.can.channel, sensor_ids, channel,
+                                 max_line_bytes=max_line_bytes)
+    summary = ReplaySummary(str(input_path), pipeline.estimator.name, chosen, why)
+    reader = LogReader(input_path, id_filter=sensor_ids, channel=chosen,
+                       max_line_bytes=max_line_bytes)
+    jump_s, skew_s = config.timing.timestamp_jump_s, config.timing.max_skew_s
+    resets = _ClockResets(reader)
     # outputs go to temporary names beside their final ones, renamed once complete: a run
     # that fails or is interrupted leaves no half file under the name the user gave
     out_tmp = _partial(output) if output else None
     csv_tmp = _partial(csv_path) if csv_path else None
-    writer = CandumpWriter(out_tmp) if out_tmp else None
-    csv = csv_tmp.open("w", encoding="ascii", newline="\n") if csv_tmp else None
-    complete = False
+    writer = csv = None
+    keep = False
     try:
+        writer = CandumpWriter(out_tmp) if out_tmp else None
+        csv = csv_tmp.open("w", encoding="ascii", newline="\n") if csv_tmp else None
         if csv:
             csv.write(CSV_HEADER)
-        with LogReader(input_path, id_filter=sensor_ids) as reader:
+        with reader:
             meter = _Progress(progress, reader.total_bytes) if progress else None
+            last = _BEFORE_ANY
             if start_s is not None:
                 _write(pipeline.start(start_s), writer, csv, pipeline, summary)
-            for n, item in enumerate(reader):
-                if isinstance(item, CanFrame):
-                    out = pipeline.process(item)
-                elif isinstance(item, BadLine):
-                    summary.bad_lines += 1
-                    report = f"{item.source}:{item.line_number}: {item.reason}: {item.text!r}"
-                    if strict:
-                        raise LogFormatError(item.source, item.line_number, f"{item.reason}: {item.text!r}")
-                    if len(summary.bad_line_reports) < _MAX_REPORTED_BAD_LINES:
-                        summary.bad_line_reports.append(report)
-                    continue
-                elif isinstance(item, DropCount):
-                    summary.dropped_by_kernel += item.count
-                    continue
-                else:  # pragma: no cover - LogItem is closed
-                    continue
-                _write(out, writer, csv, pipeline, summary)
-                if meter and n % 4096 == 0:
-                    meter.update(reader.bytes_read)
+                last = start_s
+            process = pipeline.process
+            try:
+                for n, item in enumerate(reader):
+                    if item.__class__ is CanFrame:
+                        t = item[0]
+                        if t >= last:  # the clock's restart rule (rtrate.pipeline.clock)
+                            if t - last > jump_s:
+                                resets.note(t, last)
+                            last = t
+                        elif t < last - skew_s:
+                            resets.note(t, last)
+                            last = t
+                        out = process(item)
+                        if out:
+                            _write(out, writer, csv, pipeline, summary)
+                        if meter and n % 4096 == 0:
+                            meter.update(reader.bytes_read)
+                    elif isinstance(item, BadLine):
+                        summary.bad_lines += 1
+                        report = f"{item.where()}: {item.reason}: {item.text!r}"
+                        if len(summary.bad_line_reports) < _MAX_REPORTED_BAD_LINES:
+                            summary.bad_line_reports.append(report)
+                        if strict:
+                            summary.stopped, summary.strict_stop = report, True
+                            break
+                    elif isinstance(item, DropCount):
+                        summary.dropped_by_kernel += item.count
+            except LogFormatError as err:
+                summary.stopped = str(err)
             if meter:
                 meter.finish()
             stats = reader.stats
+        summary.notes = list(reader.notes)
         summary.frames_read = stats.frames + stats.skipped_by_filter
-        complete = True
+        summary.other_channels = stats.other_channel
+        keep = summary.stopped is None or not strict
     finally:
         if writer:
             writer.stop()
@@ -128,10 +264,11 @@ def replay(
             csv.close()
         for tmp, final in ((out_tmp, output), (csv_tmp, csv_path)):
             if tmp is not None and final is not None:
-                if complete:
+                if keep:
                     os.replace(tmp, final)
                 else:
                     tmp.unlink(missing_ok=True)
+    summary.clock_resets, summary.first_clock_reset = resets.count, resets.first
     counters = pipeline.counters
     summary.sensor_frames = counters.sensor_frames
     summary.accepted = counters.accepted
@@ -222,7 +359,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_argument(p, estimator=True)
     p.add_argument("--output", metavar="OUT.log", help="candump log of the frames rtrate sends")
     p.add_argument("--csv", metavar="OUT.csv", help="CSV of the estimates")
-    p.add_argument("--strict", action="store_true", help="fail on the first malformed line")
+    p.add_argument("--channel", metavar="NAME",
+                   help="the channel to replay (an interface such as can0, or an .asc/.blf/.trc "
+                        "channel number such as 1); default: the config's can.channel if the "
+                        "log has it, else the one channel carrying the sensor ids")
+    p.add_argument("--strict", action="store_true",
+                   help="stop at the first malformed line (exit 4), and on a cut or unreadable "
+                        "input exit 4 instead of 1; no outputs are kept then")
     p.add_argument("--quiet", action="store_true", help="no summary, no progress bar")
     p.add_argument("--start", type=float, metavar="T_S",
                    help="start the output clock at T_S (the daemon logs its own; default: first frame)")
@@ -230,7 +373,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_replay(args: argparse.Namespace) -> int:
-    """``rtrate replay``: run the pipeline over a recorded log, print the summary."""
+    """``rtrate replay``: run the pipeline over a recorded log, print the summary; exit 1 if
+    the input could not be read to its end (4 with ``--strict``, also for a malformed line)."""
     summary = replay(
         Path(args.input), config_from_args(args),
         output=Path(args.output) if args.output else None,
@@ -238,7 +382,17 @@ def run_replay(args: argparse.Namespace) -> int:
         strict=args.strict,
         progress=None if args.quiet else progress_stream(),
         start_s=args.start,
+        channel=args.channel,
     )
     if not args.quiet:
-        print(summary.format())
-    return 0
+        print(summary.format(), flush=True)
+    if summary.stopped is None:
+        return 0
+    if summary.strict_stop:
+        print(f"rtrate: malformed input (--strict): {summary.stopped}", file=sys.stderr)
+    else:
+        kept = ("; no outputs kept (--strict)" if args.strict
+                else "; the outputs hold what was read before" if args.output or args.csv else "")
+        print(f"rtrate: error: the input was not read to its end: {summary.stopped}{kept}",
+              file=sys.stderr)
+    return EXIT_STRICT if args.strict else EXIT_INPUT_STOPPED

@@ -176,11 +176,11 @@ def _parse_full(
     if _DATE_STAMP.match(ts_tok):
         raise _Bad("a local date and time (candump -tA) has no time zone; " + _RECORD_WITH_L)
     if ts_tok[0] != "(":
-        if _long_form_at(parts, 1):
+        if _long_form_at(parts, 0):
             raise _Bad("a candump line without a timestamp has no absolute time; "
                        + _RECORD_WITH_L)
         raise _Bad("expected a candump -L frame line '(<seconds>) <interface> <id>#<data>'")
-    if _long_form_at(parts, 2):
+    if _long_form_at(parts, 1):
         return _parse_long(parts, id_filter, channel)
     if len(parts) != 3 and not (len(parts) == 4 and parts[3] in _DIRECTIONS):
         raise _Bad("expected a candump -L line '(<seconds>) <interface> <id>#<data>' and an "
@@ -260,7 +260,8 @@ def _check_length(data: bytes, is_fd: bool) -> None:
 
 
 def _long_form_at(parts: list[str], at: int) -> bool:
-    """Whether ``parts`` from index ``at`` read '<if> [RX|TX f f] <id> [<len>] ...'."""
+    """Whether ``parts`` read '<if> [RX|TX f f] <id> [<len>] ...' from the interface at
+    index ``at``: the length token is where the screen format puts it."""
     length_at = at + 2 + 3 * (parts[at + 1: at + 2] == ["RX"] or parts[at + 1: at + 2] == ["TX"])
     return len(parts) > length_at and parts[length_at][:1] in ("[", "{")
 

@@ -271,14 +271,14 @@ class LogReader:
                         yield from self._flush(pending)
                     if dropped:
                         continue  # its line drew a warning: that line is the bad line
-                    if channel is not None and pycan.channel_name(msg.channel, fmt) != channel:
+                    item = pycan.from_message(msg, source, number, fmt, unit)
+                    if isinstance(item, BadLine):
+                        self._bad += 1
+                        yield item
+                    elif channel is not None and item.channel != channel:
                         self._other += 1
-                    elif id_filter is None or msg.is_error_frame or msg.arbitration_id in id_filter:
-                        item = pycan.from_message(msg, source, number, fmt, unit)
-                        if item.__class__ is CanFrame:
-                            self._frames += 1
-                        else:
-                            self._bad += 1
+                    elif id_filter is None or item.is_error_frame or item.arbitration_id in id_filter:
+                        self._frames += 1
                         yield item
                     else:
                         self._skipped += 1

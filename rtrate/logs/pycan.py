@@ -215,7 +215,7 @@ class WarningCapture(logging.Filter):
         if record.levelno < logging.WARNING:
             return True
         number, unit, text = self._where()
-        message = record.getMessage()
+        message = record.getMessage().removeprefix(f"{self._name}: ")
         self.pending.append(bad_line(self._source, number, text or message,
                                      f"python-can {self._name}: {message[:200]}", unit))
         return False
