@@ -4,8 +4,8 @@ Exit status: 0 success; 1 runtime error (reported, no traceback), including an i
 that cannot be read to its end; 2 usage error; 3 design outside limits (`rtrate design`);
 4 malformed input with ``--strict`` (and never without it); 78 configuration error
 (EX_CONFIG, the key path in the message). A closed stdout (``rtrate replay ... | head``)
-ends the command quietly. Other libraries' log messages (python-can, cantools) show from
-warnings up, and all of them with ``--log-level debug``.
+ends the command quietly. Other libraries' log messages (python-can, cantools, ...) show
+from warnings up, and all of them with ``--log-level debug``.
 """
 
 from __future__ import annotations
@@ -83,15 +83,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _configure_logging(level: str) -> None:
-    """rtrate's own loggers at ``level``; other libraries' from warnings up unless debug."""
+    """rtrate's own loggers at ``level``; every other library's (python-can, cantools,
+    matplotlib, ...) from warnings up, unless ``level`` is debug."""
+    chosen = getattr(logging, level.upper())
     logging.basicConfig(
-        level=getattr(logging, level.upper()), stream=sys.stderr,
+        level=chosen if level == "debug" else max(chosen, logging.WARNING), stream=sys.stderr,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    chosen = getattr(logging, level.upper())
-    third_party = chosen if level == "debug" else max(chosen, logging.WARNING)
-    for name in ("can", "cantools", "asammdf"):
-        logging.getLogger(name).setLevel(third_party)
+    logging.getLogger("rtrate").setLevel(chosen)
 
 
 def _quiet_stdout() -> None:

@@ -254,6 +254,8 @@ def replay(
                 meter.finish()
             stats = reader.stats
         summary.notes = list(reader.notes)
+        if stats.other_channel and not stats.frames + stats.skipped_by_filter:
+            summary.notes.append(f"no frame of the log is on channel {chosen!r}")
         summary.frames_read = stats.frames + stats.skipped_by_filter
         summary.other_channels = stats.other_channel
         keep = summary.stopped is None or not strict
