@@ -124,6 +124,55 @@ def test_line_forms(line: str, expected: CanFrame) -> None:
     assert parse_candump_line(line) == expected
 
 
+@pytest.mark.parametrize(
+    ("line", "expected"),
+    [
+        (" (1700000000.000400)  can0  0CFF5181   [8]  00 7D 00 00 00 00 00 4C",
+         frame(timestamp_s=1700000000.0004, arbitration_id=PD, is_extended_id=True,
+               data=bytes.fromhex("007D00000000004C"))),
+        (" (1700000000.000400)  can0  123   [2]  01 02", frame(timestamp_s=1700000000.0004,
+                                                         data=b"\x01\x02")),
+        (" (1700000000.000400)  vcan1  RX - -  123   [2]  01 02",
+         frame(timestamp_s=1700000000.0004, data=b"\x01\x02", channel="vcan1")),
+        (" (1700000000.000400)  can0  TX B E  123   [1]  FF", frame(timestamp_s=1700000000.0004,
+                                                              data=b"\xff")),
+        (" (1700000000.000400)  can0  123   [8]  remote request",
+         frame(timestamp_s=1700000000.0004, is_remote_frame=True)),
+        (" (1700000000.000400)  can0  123  [12]  " + " ".join(["AB"] * 12),
+         frame(timestamp_s=1700000000.0004, data=b"\xab" * 12, is_fd=True)),
+        (" (1700000000.000400)  can0  123  [08]  " + " ".join(["AB"] * 8),
+         frame(timestamp_s=1700000000.0004, data=b"\xab" * 8, is_fd=True)),
+        (" (1700000000.000400)  can0  123   {F}  01 02 03 04 05 06 07 08",
+         frame(timestamp_s=1700000000.0004, data=bytes(range(1, 9)))),
+        (" (1700000000.000400)  can0  123   [3]  41 20 42   'A B'",
+         frame(timestamp_s=1700000000.0004, data=b"A B")),
+        (" (1700000000.000400)  can0  20000004   [8]  00 04 00 00 00 00 00 00   ERRORFRAME",
+         frame(timestamp_s=1700000000.0004, arbitration_id=4, is_extended_id=True,
+               is_error_frame=True, data=bytes.fromhex("0004000000000000"))),
+    ],
+)
+def test_candump_screen_lines_with_absolute_time(line: str, expected: CanFrame) -> None:
+    assert parse_candump_line(line) == expected
+
+
+@pytest.mark.parametrize(
+    ("line", "reason"),
+    [
+        (" (1700000000.000400)  can0  123   [3]  01 02", "expected 3 data bytes"),
+        (" (1700000000.000400)  can0  123   [2]  01 02 03", "unexpected text after the data"),
+        (" (1700000000.000400)  can0  123  [13]  " + " ".join(["00"] * 13), "13 bytes"),
+        (" (1700000000.000400)  can0  RX x -  123   [1]  01", "-x flags"),
+        (" (000.000400)  can0  123   [1]  01", "relative (candump -td or -tz)"),
+        ("  can0  123   [1]  01", "without a timestamp"),
+        ("  can0  RX - -  123   [1]  01", "without a timestamp"),
+        (" (2023-11-14 22:13:20.000400)  can0  123   [1]  01", "candump -tA"),
+    ],
+)
+def test_candump_screen_lines_that_are_not_frames(line: str, reason: str) -> None:
+    item = parse_candump_line(line)
+    assert isinstance(item, BadLine) and reason in item.reason
+
+
 @pytest.mark.parametrize("line", ["(1.5) ca\x1cn0 123#00", "(1.5) ca\u00a0n0 123#00",
                                   "(\u0661.5) can0 123#00"])
 def test_unicode_whitespace_and_digits_are_not_frames(line: str) -> None:
@@ -568,8 +617,17 @@ NEAR_VALID = st.builds(
 )
 
 
+SCREEN = st.builds(
+    lambda parts: " ".join(parts),
+    st.lists(st.sampled_from(["(1700000000.000400)", "(000.1)", "(2023-11-14", "can0", "RX", "TX",
+                              "-", "B", "E", "123", "0CFF5181", "20000004", "[8]", "[12]", "[2]",
+                              "{F}", "{x}", "[]", "01", "ZZ", "remote", "request", "'a", "b'",
+                              "ERRORFRAME", "#"]), max_size=14),
+)
+
+
 @HYPOTHESIS
-@given(st.one_of(st.text(max_size=200), NEAR_VALID))
+@given(st.one_of(st.text(max_size=200), NEAR_VALID, SCREEN))
 def test_parser_never_raises(line: str) -> None:
     item = parse_candump_line(line, 7, source="fuzz")
     assert item is None or isinstance(item, (CanFrame, BadLine, DropCount))
@@ -587,7 +645,7 @@ def full_parser(line: str, id_filter: frozenset[int] | None, channel: str | None
 
 
 @HYPOTHESIS
-@given(st.one_of(st.text(max_size=200), NEAR_VALID),
+@given(st.one_of(st.text(max_size=200), NEAR_VALID, SCREEN),
        st.frozensets(st.sampled_from([0x123, 0x124, PD, 0x80]), max_size=3),
        st.sampled_from([None, "can0", "vcan10", "#"]))
 def test_fast_paths_agree_with_the_full_parser(
