@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rtrate.errors import LogFormatError, RtrateError
-from rtrate.logs.candump import _Bad, _parse_full, parse_line
+from rtrate.logs.candump import Marker, _Bad, _parse_full, parse_line
 from rtrate.logs.files import (
     BadLine,
     CandumpWriter,
@@ -124,6 +124,55 @@ def test_line_forms(line: str, expected: CanFrame) -> None:
     assert parse_candump_line(line) == expected
 
 
+@pytest.mark.parametrize(
+    ("line", "expected"),
+    [
+        (" (1700000000.000400)  can0  0CFF5181   [8]  00 7D 00 00 00 00 00 4C",
+         frame(timestamp_s=1700000000.0004, arbitration_id=PD, is_extended_id=True,
+               data=bytes.fromhex("007D00000000004C"))),
+        (" (1700000000.000400)  can0  123   [2]  01 02", frame(timestamp_s=1700000000.0004,
+                                                         data=b"\x01\x02")),
+        (" (1700000000.000400)  vcan1  RX - -  123   [2]  01 02",
+         frame(timestamp_s=1700000000.0004, data=b"\x01\x02", channel="vcan1")),
+        (" (1700000000.000400)  can0  TX B E  123   [1]  FF", frame(timestamp_s=1700000000.0004,
+                                                              data=b"\xff")),
+        (" (1700000000.000400)  can0  123   [8]  remote request",
+         frame(timestamp_s=1700000000.0004, is_remote_frame=True)),
+        (" (1700000000.000400)  can0  123  [12]  " + " ".join(["AB"] * 12),
+         frame(timestamp_s=1700000000.0004, data=b"\xab" * 12, is_fd=True)),
+        (" (1700000000.000400)  can0  123  [08]  " + " ".join(["AB"] * 8),
+         frame(timestamp_s=1700000000.0004, data=b"\xab" * 8, is_fd=True)),
+        (" (1700000000.000400)  can0  123   {F}  01 02 03 04 05 06 07 08",
+         frame(timestamp_s=1700000000.0004, data=bytes(range(1, 9)))),
+        (" (1700000000.000400)  can0  123   [3]  41 20 42   'A B'",
+         frame(timestamp_s=1700000000.0004, data=b"A B")),
+        (" (1700000000.000400)  can0  20000004   [8]  00 04 00 00 00 00 00 00   ERRORFRAME",
+         frame(timestamp_s=1700000000.0004, arbitration_id=4, is_extended_id=True,
+               is_error_frame=True, data=bytes.fromhex("0004000000000000"))),
+    ],
+)
+def test_candump_screen_lines_with_absolute_time(line: str, expected: CanFrame) -> None:
+    assert parse_candump_line(line) == expected
+
+
+@pytest.mark.parametrize(
+    ("line", "reason"),
+    [
+        (" (1700000000.000400)  can0  123   [3]  01 02", "expected 3 data bytes"),
+        (" (1700000000.000400)  can0  123   [2]  01 02 03", "unexpected text after the data"),
+        (" (1700000000.000400)  can0  123  [13]  " + " ".join(["00"] * 13), "13 bytes"),
+        (" (1700000000.000400)  can0  RX x -  123   [1]  01", "-x flags"),
+        (" (000.000400)  can0  123   [1]  01", "relative (candump -td or -tz)"),
+        ("  can0  123   [1]  01", "without a timestamp"),
+        ("  can0  RX - -  123   [1]  01", "without a timestamp"),
+        (" (2023-11-14 22:13:20.000400)  can0  123   [1]  01", "candump -tA"),
+    ],
+)
+def test_candump_screen_lines_that_are_not_frames(line: str, reason: str) -> None:
+    item = parse_candump_line(line)
+    assert isinstance(item, BadLine) and reason in item.reason
+
+
 @pytest.mark.parametrize("line", ["(1.5) ca\x1cn0 123#00", "(1.5) ca\u00a0n0 123#00",
                                   "(\u0661.5) can0 123#00"])
 def test_unicode_whitespace_and_digits_are_not_frames(line: str) -> None:
@@ -137,14 +186,14 @@ def test_blank_and_comment_lines_are_ignored(line: str) -> None:
 
 
 @pytest.mark.parametrize(
-    ("line", "count"),
+    ("line", "count", "interface"),
     [
-        ("DROPCOUNT: dropped 3 CAN frames on 'can0' socket (total drops 7)", 3),
-        ("DROPCOUNT: dropped 1 CAN frame on 'any' socket (total drops 1)\r\n", 1),
+        ("DROPCOUNT: dropped 3 CAN frames on 'can0' socket (total drops 7)", 3, "can0"),
+        ("DROPCOUNT: dropped 1 CAN frame on 'any' socket (total drops 1)\r\n", 1, "any"),
     ],
 )
-def test_dropcount_lines(line: str, count: int) -> None:
-    assert parse_candump_line(line, 9) == DropCount(9, count)
+def test_dropcount_lines(line: str, count: int, interface: str) -> None:
+    assert parse_candump_line(line, 9) == DropCount(9, count, interface)
 
 
 MIXED = """\
@@ -168,7 +217,7 @@ def test_mixed_file_counts_every_line_type(tmp_path: Path) -> None:
     kinds = [type(item).__name__ for item in items]
     assert kinds == ["CanFrame", "DropCount", "CanFrame", "CanFrame", "CanFrame", "BadLine",
                      "DropCount", "CanFrame"]
-    assert items[1] == DropCount(4, 2)
+    assert items[1] == DropCount(4, 2, "can0")
     assert isinstance(items[5], BadLine) and items[5].line_number == 8
     assert reader.stats == LogStats(lines=10, frames=5, bad_lines=1, dropcount_total=7,
                                     ignored_lines=2)
@@ -179,8 +228,8 @@ def test_mixed_file_counts_every_line_type(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("line", "reason"),
     [
-        ("garbage", "expected a frame line"),
-        ("1700000000.000400 can0 123#00", "expected a frame line"),
+        ("garbage", "expected a candump -L frame line"),
+        ("1700000000.000400 can0 123#00", "expected a candump -L frame line"),
         ("(1700000000.000400 can0 123#00", "timestamp"),
         ("(abc) can0 123#00", "timestamp '(abc)'"),
         ("(nan) can0 123#00", "timestamp"),
@@ -274,8 +323,8 @@ def test_id_filter_keeps_error_frames_and_odd_lines(tmp_path: Path) -> None:
     assert [(f.arbitration_id, f.is_error_frame) for f in frames] == [
         (0x80, True), (0x124, False), (0x124, False), (0x124, False)]
     bad = [i for i in items if isinstance(i, BadLine)]
-    assert [b.line_number for b in bad] == [7]  # line 6 has a filtered-out id: skipped
-    assert reader.stats == LogStats(lines=9, frames=4, skipped_by_filter=3, bad_lines=1,
+    assert [b.line_number for b in bad] == [6, 7]  # malformed whatever the id
+    assert reader.stats == LogStats(lines=9, frames=4, skipped_by_filter=2, bad_lines=2,
                                     dropcount_total=1)
 
 
@@ -299,7 +348,7 @@ def test_id_filter_empty_set_skips_all_but_error_frames() -> None:
          "(0000000001.500000) can0 123##0000102030405060708090A0B"),
         (frame(is_error_frame=True, arbitration_id=0x80, is_extended_id=True, data=bytes(8)),
          "(0000000001.500000) can0 20000080#0000000000000000"),
-        (frame(channel="vcan1", timestamp_s=12345678901.25), "(12345678901.250000) vcan1 123#"),
+        (frame(channel="vcan1", timestamp_s=7258118399.25), "(7258118399.250000) vcan1 123#"),
     ],
 )
 def test_format_candump_line(value: CanFrame, line: str) -> None:
@@ -324,6 +373,8 @@ def test_format_candump_line(value: CanFrame, line: str) -> None:
         (frame(timestamp_s=-1.0), "timestamp"),
         (frame(timestamp_s=float("nan")), "timestamp"),
         (frame(timestamp_s=float("inf")), "timestamp"),
+        (frame(timestamp_s=7258118400.0), "1970 to 2200"),
+        (frame(timestamp_s=2.0**47), "1970 to 2200"),
     ],
 )
 def test_format_rejects_frames_candump_cannot_hold(value: CanFrame, problem: str) -> None:
@@ -395,7 +446,7 @@ def test_mf4_without_asammdf_is_a_clear_error(tmp_path: Path) -> None:
         pytest.skip("asammdf is installed, so .mf4 files are readable")
     path = write_log(tmp_path, "not mdf", "capture.mf4")
     with pytest.raises(LogFormatError, match="cannot read as '.mf4'.*asammdf"):
-        LogReader(path)
+        list(LogReader(path))
 
 
 def test_progress_counts_bytes(tmp_path: Path) -> None:
@@ -491,10 +542,11 @@ def test_python_can_fd_remote_error_frames(tmp_path: Path) -> None:
     write_python_can(path, msgs)
     items = [i for i in iter_log(path) if isinstance(i, CanFrame)]
     assert [i.timestamp_s for i in items] == pytest.approx([t0, t0 + 1, t0 + 2])
+    # channels as the BLF numbers them: python-can's 0 is the file's (and Vector's) 1
     assert [i._replace(timestamp_s=0.0) for i in items] == [
-        CanFrame(0.0, 0x124, b"", False, "can1", is_remote_frame=True),
-        CanFrame(0.0, 0x125, bytes(range(12)), False, "can0", is_fd=True),
-        CanFrame(0.0, 0, b"", True, "can0", is_error_frame=True),
+        CanFrame(0.0, 0x124, b"", False, "2", is_remote_frame=True),
+        CanFrame(0.0, 0x125, bytes(range(12)), False, "1", is_fd=True),
+        CanFrame(0.0, 0, b"", True, "1", is_error_frame=True),
     ]
 
 
@@ -515,21 +567,22 @@ def test_csv_fd_frame_becomes_bad_line(tmp_path: Path) -> None:
     write_python_can(path, msgs)
     items = list(iter_log(path))
     assert isinstance(items[0], CanFrame)
-    assert isinstance(items[1], BadLine) and items[1].line_number == 2
-    assert "12 bytes" in items[1].reason
+    assert isinstance(items[1], BadLine) and items[1].line_number == 3  # the file's line
+    assert "12 bytes" in items[1].reason and items[1].where().endswith("capture.csv:3")
 
 
 def test_not_a_blf_file_is_a_log_format_error(tmp_path: Path) -> None:
     path = write_log(tmp_path, "this is not a BLF file" * 10, "capture.blf")
+    reader = LogReader(path)  # opening reads nothing: the content fails while iterating
     with pytest.raises(LogFormatError, match="cannot read as '.blf': BLFParseError"):
-        LogReader(path)
+        list(reader)
 
 
 def test_truncated_blf_is_a_log_format_error(tmp_path: Path) -> None:
     path = tmp_path / "capture.blf"
     write_python_can(path, messages() * 20)
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    with pytest.raises(LogFormatError, match="BLFReader failed"):
+    with pytest.raises(LogFormatError, match=r"record 1: python-can BLFReader stopped"):
         list(iter_log(path))
 
 
@@ -538,9 +591,11 @@ def test_asc_bad_hex_is_a_log_format_error(tmp_path: Path) -> None:
     write_python_can(path, messages())
     text = path.read_text().replace("Rx   d 8 02 01", "Rx   d 8 0Z 01")
     path.write_text(text)
-    with pytest.raises(LogFormatError, match="ASCReader failed after 2 records") as info:
-        list(iter_log(path))
-    assert info.value.line_number == 3
+    items = []
+    with pytest.raises(LogFormatError, match="capture.asc:8: python-can ASCReader stopped") as info:
+        items.extend(iter_log(path))
+    assert info.value.line_number == 8  # the file's line, not the record's ordinal (3)
+    assert len(items) == 2  # the records before it
 
 
 # --- properties -----------------------------------------------------------------------------
@@ -562,8 +617,17 @@ NEAR_VALID = st.builds(
 )
 
 
+SCREEN = st.builds(
+    lambda parts: " ".join(parts),
+    st.lists(st.sampled_from(["(1700000000.000400)", "(000.1)", "(2023-11-14", "can0", "RX", "TX",
+                              "-", "B", "E", "123", "0CFF5181", "20000004", "[8]", "[12]", "[2]",
+                              "{F}", "{x}", "[]", "01", "ZZ", "remote", "request", "'a", "b'",
+                              "ERRORFRAME", "#"]), max_size=14),
+)
+
+
 @HYPOTHESIS
-@given(st.one_of(st.text(max_size=200), NEAR_VALID))
+@given(st.one_of(st.text(max_size=200), NEAR_VALID, SCREEN))
 def test_parser_never_raises(line: str) -> None:
     item = parse_candump_line(line, 7, source="fuzz")
     assert item is None or isinstance(item, (CanFrame, BadLine, DropCount))
@@ -571,29 +635,41 @@ def test_parser_never_raises(line: str) -> None:
         assert item.line_number == 7 and item.source == "fuzz" and item.reason
 
 
-def full_parser(line: str, id_filter: frozenset[int] | None) -> object:
+def full_parser(line: str, id_filter: frozenset[int] | None, channel: str | None = None) -> object:
     """What the full parser alone makes of ``line`` (a bad line as its reason)."""
     try:
-        item = _parse_full(line, id_filter)
+        item = _parse_full(line, id_filter, channel)
     except _Bad as bad:
         return ("bad", str(bad))
-    return DropCount(1, item) if isinstance(item, int) else item
+    return DropCount(1, item.count, item.interface) if isinstance(item, DropCount) else item
 
 
 @HYPOTHESIS
-@given(st.one_of(st.text(max_size=200), NEAR_VALID),
-       st.frozensets(st.sampled_from([0x123, 0x124, PD, 0x80]), max_size=3))
-def test_fast_paths_agree_with_the_full_parser(line: str, id_filter: frozenset[int]) -> None:
+@given(st.one_of(st.text(max_size=200), NEAR_VALID, SCREEN),
+       st.frozensets(st.sampled_from([0x123, 0x124, PD, 0x80]), max_size=3),
+       st.sampled_from([None, "can0", "vcan10", "#"]))
+def test_fast_paths_agree_with_the_full_parser(
+        line: str, id_filter: frozenset[int], channel: str | None) -> None:
     fast = parse_line(line, 1, "x", None)
     expected = full_parser(line, None)
     if isinstance(fast, BadLine):
         assert expected == ("bad", fast.reason)
     else:
         assert fast == expected
-    filtered = parse_line(line, 1, "x", id_filter)
+    filtered = parse_line(line, 1, "x", id_filter, channel)
     if isinstance(expected, CanFrame):
-        keep = expected.is_error_frame or expected.arbitration_id in id_filter
-        assert filtered == (expected if keep else full_parser(line, id_filter))
+        if channel is not None and expected.channel != channel:
+            want: object = Marker.OTHER_CHANNEL
+        elif expected.is_error_frame or expected.arbitration_id in id_filter:
+            want = expected
+        else:
+            want = Marker.SKIPPED
+        assert filtered == want
+        assert full_parser(line, id_filter, channel) == want
+    elif isinstance(fast, BadLine):  # malformed whatever its id or interface
+        assert isinstance(filtered, BadLine) and filtered.reason == fast.reason
+    else:
+        assert filtered == fast
 
 
 @st.composite

@@ -270,6 +270,20 @@ def test_a_minute_of_silence_costs_the_frames_the_daemon_would_send(tmp_path: Pa
     assert summary.diag_frames == 599 * 5
 
 
+def test_a_gap_beyond_a_day_is_a_clock_step_not_a_silence_to_fill(tmp_path: Path) -> None:
+    """--start decades before epoch-stamped frames owes no keep-alives for the years between
+    (before the cap replay ran for days): the first frame only restarts the clock."""
+    frames = stream(0.03, lambda t: 200.0, lambda t: 1.0)
+    log = write_candump(frames, tmp_path / "in.log")
+    summary = replay(log, CONFIG, start_s=T0 - 30 * 365 * 86_400.0)
+    assert summary.outputs_by_status["INITIALISING"] >= 1
+    assert sum(summary.outputs_by_status.values()) < 100 and summary.diag_frames <= 5
+    pipeline = Pipeline(CONFIG)
+    pipeline.start(T0)
+    assert list(pipeline.idle_frames(T0 + 86_400.0 + 1.0)) == []
+    assert next(pipeline.idle_frames(T0 + 86_400.0), None)  # a day is still filled
+
+
 @pytest.mark.parametrize(("p_i_kpa", "p_d_kpa"), [(900.0, 1.0), (200.0, 6.0), (200.0, -6.0)])
 def test_samples_beyond_the_sensor_ranges_are_rejected_and_counted_never_published(
         tmp_path: Path, p_i_kpa: float, p_d_kpa: float) -> None:

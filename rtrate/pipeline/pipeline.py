@@ -66,6 +66,10 @@ _isfinite = math.isfinite
 # idle_frames hands out what a silence owes in lists of at most this much schedule time
 # (about 150 frames a second at the default periods), so an hour of it never sits in memory
 IDLE_CHUNK_S = 1.0
+# ... and fills a silence only up to this long (a day: 8.6 million keep-alives, about a
+# minute of replay): a longer gap is a clock step, not a pause of the recording (``--start 0``
+# before epoch stamps would otherwise owe 55 years of keep-alives); it only restarts the clock
+MAX_FILLED_SILENCE_S = 86_400.0
 _new_tuple = tuple.__new__  # CanFrame(...) without its keyword defaults: 0.21 µs, not 0.66
 
 
@@ -216,11 +220,13 @@ class Pipeline:
         beyond the jump limit). So this is every keep-alive and RTRATE_DIAG page due before
         ``t_s − max_skew_s``, in lists of at most ``IDLE_CHUNK_S`` of schedule time: the
         work and memory of an hour's silence are those of its frames, one list at a time.
+        A gap beyond ``MAX_FILLED_SILENCE_S`` is taken for a clock step and gets nothing.
         :meth:`process` hands them to :attr:`idle_sink` (replay's); the daemon never needs to.
         """
         clock = self.clock
         timing = self.config.timing
-        if not (clock.started and _isfinite(t_s) and t_s - clock.last_t > self._jump_s):
+        if not (clock.started and _isfinite(t_s)
+                and self._jump_s < t_s - clock.last_t <= MAX_FILLED_SILENCE_S):
             return
         # due < t − max_skew on the microsecond grid: due <= that minus one microsecond
         limit = grid_s(micros(t_s) - micros(timing.max_skew_s) - 1)
