@@ -1,4 +1,4 @@
-"""The `rtrate` command line: design, replay, simulate, study, plot, run, calibration tools.
+"""The `rtrate` command line: design, replay, simulate, study, plot, run, calibration tools, corpus.
 
 Exit status: 0 success; 1 runtime error (reported, no traceback); 2 usage error;
 3 design outside limits (`rtrate design`); 4 malformed input with ``--strict``;
@@ -28,6 +28,7 @@ def _build_parser() -> argparse.ArgumentParser:
     from rtrate import replay
     from rtrate.analysis import cli as analysis_cli
     from rtrate.calib import cli as calib_cli
+    from rtrate.corpus import cli as corpus_cli
     from rtrate.daemon import cli as daemon_cli
     from rtrate.sim import cli as sim_cli
 
@@ -40,7 +41,7 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     # each package registers its own subcommands (and imports its heavy parts only when run)
-    for package in (analysis_cli, replay, sim_cli, daemon_cli, calib_cli):
+    for package in (analysis_cli, replay, sim_cli, daemon_cli, calib_cli, corpus_cli):
         package.register(sub)
     return parser
 
