@@ -35,7 +35,7 @@ from rtrate.errors import RtrateError
 IDENTICAL, WITHIN, DIFFERS, ONLY_A, ONLY_B = (
     "identical", "within_tolerance", "differs", "only_in_a", "only_in_b")
 _SUMMARY_COLUMNS = ("frames_read", "sensor_frames", "accepted", "bad_lines", "dropped_by_kernel",
-                    "health_flags", "filter_resets")
+                    "health_flags", "filter_resets", "estimate_restarts")
 _RATE = "dpdt_kpa_s"
 
 

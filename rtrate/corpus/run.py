@@ -188,9 +188,13 @@ def _client(scheduler: str | None, workers: int | None, debug: bool) -> Iterator
         with contextlib.ExitStack() as stack:
             if scheduler is None:
                 n = workers or len(os.sched_getaffinity(0))
-                cluster = stack.enter_context(distributed.LocalCluster(
-                    n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                    dashboard_address=None, silence_logs=False if debug else logging.ERROR))
+                try:
+                    cluster = stack.enter_context(distributed.LocalCluster(
+                        n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        dashboard_address=None, silence_logs=False if debug else logging.ERROR))
+                except (OSError, RuntimeError, TimeoutError) as err:
+                    raise RtrateError(f"cannot start the local Dask cluster of {n} workers: "
+                                      f"{err}") from err
                 client = stack.enter_context(distributed.Client(cluster))
             else:
                 try:

@@ -40,7 +40,7 @@ _HEAD: tuple[tuple[str, str], ...] = (
 )
 _MIDDLE: tuple[tuple[str, str], ...] = (
     ("diag_frames", _I), ("availability", _F), ("peak_abs_rate_kpa_s", _F),
-    ("filter_resets", _I), ("health_bits", _I), ("health_flags", _S),
+    ("filter_resets", _I), ("estimate_restarts", _I), ("health_bits", _I), ("health_flags", _S),
     ("t_first_s", _F), ("t_last_s", _F), ("duration_s", _F),
     ("wall_time_s", _F), ("worker", _S),
     ("rtrate_version", _S), ("config_hash", _S), ("estimator", _S),

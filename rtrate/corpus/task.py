@@ -14,8 +14,15 @@ What a row says beyond :class:`rtrate.replay.ReplaySummary`:
 
     availability         VALID or DEGRADED BRAKE_RATE frames / those with a measurement
     peak_abs_rate_kpa_s  max |RATE_DpDt| over the VALID and DEGRADED frames
-    health_bits          OR of DIAG_Health over the RTRATE_DIAG page-0 frames (every 100 ms)
-    filter_resets        page-0 frames where HEALTH_FILTER_RESET rises (0 → 1)
+    health_bits          OR of DIAG_Health over the RTRATE_DIAG page-0 frames: the flags
+                         as the bus carried them, one snapshot per diag period (100 ms), so
+                         a flag set for less than that may not show
+    filter_resets        page-0 frames where HEALTH_FILTER_RESET rises: a lower bound, for
+                         the same reason (a reset re-converges within a few ms)
+    estimate_restarts    times BRAKE_RATE went back to VALID or DEGRADED after INITIALISING
+                         or INVALID_INPUT, having published before: exact, from every frame
+                         (each pipeline restart after a timestamp jump, each outage of the
+                         inputs; a Kalman reset without an outage is not one)
     t_first_s, t_last_s  the first and last BRAKE_RATE timestamps; duration_s between them
 """
 
@@ -43,6 +50,7 @@ from rtrate.errors import ConfigError, DbcError, RtrateError
 RESULTS_DIR = "results"
 OUTPUTS_DIR = "outputs"
 PUBLISHED = ("VALID", "DEGRADED")
+_INTERRUPTIONS = ("INITIALISING", "INVALID_INPUT")
 HEALTH_FLAGS: dict[int, str] = {
     getattr(values, name): name.removeprefix("HEALTH_")
     for name in sorted(dir(values)) if name.startswith("HEALTH_")
@@ -112,8 +120,8 @@ def process_log(job: LogJob) -> TaskResult:
         row["reason"] = f"internal error: {type(err).__name__}: {err}"
     row["wall_time_s"] = time.perf_counter() - started
     if row["status"] == "ok" or cache:
-        _write_result(Path(job.run_dir), result_key(row["input_sha256"], job.config_hash,
-                                                    job.version), row)
+        key = result_key(row["input_sha256"], job.config_hash, job.version)
+        _write_result(Path(job.run_dir), key, row)
     return TaskResult(row)
 
 
@@ -161,9 +169,16 @@ def _replay_into(job: LogJob, key: str) -> dict[str, Any]:
         shutil.rmtree(scratch, ignore_errors=True)
 
 
+def result_path(run_dir: Path, key: str, truth_sha256: str | None) -> Path:
+    """Where one result is kept: by its key, and by its truth table when it has one (the
+    same log with and without a truth beside it has two results, sharing the outputs)."""
+    truth = f"-truth-{truth_sha256[:16]}" if truth_sha256 else ""
+    return run_dir / RESULTS_DIR / f"{key}{truth}.json"
+
+
 def _cached_result(run_dir: Path, key: str, truth_sha256: str | None) -> dict[str, Any] | None:
     """The row stored for ``key``, if it is whole and still true (same truth, outputs there)."""
-    path = run_dir / RESULTS_DIR / f"{key}.json"
+    path = result_path(run_dir, key, truth_sha256)
     try:
         row = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -177,7 +192,7 @@ def _cached_result(run_dir: Path, key: str, truth_sha256: str | None) -> dict[st
 
 
 def _write_result(run_dir: Path, key: str, row: dict[str, Any]) -> None:
-    _atomic_write(run_dir / RESULTS_DIR / f"{key}.json",
+    _atomic_write(result_path(run_dir, key, row["truth_sha256"]),
                   (json.dumps(row, sort_keys=True, indent=1) + "\n").encode("utf-8"))
 
 
@@ -220,22 +235,19 @@ def _diag_signals(dbc_path: Path, message: str) -> tuple[bytes, Any, Any]:
 
 
 def _diag_health(out_log: Path, config: Config) -> dict[str, Any]:
-    """Health flags seen and filter resets, from the page-0 RTRATE_DIAG frames."""
+    """The health flags and FILTER_RESET rises seen on the page-0 RTRATE_DIAG frames."""
     tag, page_signal, health_signal = _diag_signals(config.can.dbc_path, config.can.diag.message)
-    seen = resets = 0
-    previous = 0
+    seen = previous = resets = 0
+    reset_bit = values.HEALTH_FILTER_RESET
     with open(out_log, "rb") as fh:
         for line in fh:
-            if tag not in line:
-                continue
-            data = bytes.fromhex(line.rsplit(b"#", 1)[1].strip().decode("ascii"))
-            if page_signal.raw(data) != 0:
-                continue
-            bits = health_signal.raw(data)
-            seen |= bits
-            if bits & values.HEALTH_FILTER_RESET and not previous & values.HEALTH_FILTER_RESET:
-                resets += 1
-            previous = bits
+            if tag in line:
+                data = bytes.fromhex(line.rsplit(b"#", 1)[1].strip().decode("ascii"))
+                if page_signal.raw(data) == 0:
+                    bits = health_signal.raw(data)
+                    seen |= bits
+                    resets += bool(bits & reset_bit and not previous & reset_bit)
+                    previous = bits
     return {"health_bits": seen, "health_flags": health_flag_names(seen), "filter_resets": resets}
 
 
@@ -249,15 +261,22 @@ def health_flag_names(bits: int) -> str:
 
 
 def _estimate_figures(out_csv: Path) -> dict[str, Any]:
-    """Availability, peak |rate| and the time span of the BRAKE_RATE frames (replay CSV)."""
-    measured = published = 0
+    """Availability, peak |rate|, restarts and the time span of the BRAKE_RATE frames."""
+    measured = published = restarts = 0
     peak = -math.inf
     first = last = None
+    has_published = interrupted = False
     with open(out_csv, newline="", encoding="ascii") as fh:
         for row in csv.DictReader(fh):
             t = float(row["t_s"])
             first = t if first is None else first
             last = t
+            status = row["status"]
+            if status in PUBLISHED:
+                restarts += has_published and interrupted
+                has_published, interrupted = True, False
+            elif status in _INTERRUPTIONS:
+                interrupted = True
             if not row["p_d_kpa"]:
                 continue  # a keep-alive or marker: no measurement behind it
             measured += 1
@@ -268,6 +287,7 @@ def _estimate_figures(out_csv: Path) -> dict[str, Any]:
     return {
         "availability": published / measured if measured else None,
         "peak_abs_rate_kpa_s": peak if peak > -math.inf else None,
+        "estimate_restarts": restarts,
         "t_first_s": first, "t_last_s": last,
         "duration_s": round(last - first, 6) if first is not None and last is not None else 0.0,
     }
