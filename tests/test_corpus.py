@@ -392,7 +392,8 @@ def test_daemon_and_cli_do_not_import_dask_or_pyarrow() -> None:
             "rtrate.cli._build_parser(); "
             "bad = [m for m in ('dask', 'distributed', 'pyarrow') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+    done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True,
+                          text=True,
                           cwd=REPO, timeout=60, env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin"})
     assert done.returncode == 0, done.stdout + done.stderr
 

@@ -189,9 +189,13 @@ def _client(scheduler: str | None, workers: int | None, debug: bool) -> Iterator
             if scheduler is None:
                 n = workers or len(os.sched_getaffinity(0))
                 try:
+                    # no dashboard; the scheduler's HTTP server (health routes) is still
+                    # started, so it gets a free port on loopback instead of 8787
                     cluster = stack.enter_context(distributed.LocalCluster(
                         n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                        dashboard_address=None, silence_logs=False if debug else logging.ERROR))
+                        dashboard_address=None,
+                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                        silence_logs=False if debug else logging.ERROR))
                 except (OSError, RuntimeError, TimeoutError) as err:
                     raise RtrateError(f"cannot start the local Dask cluster of {n} workers: "
                                       f"{err}") from err
