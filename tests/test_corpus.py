@@ -146,8 +146,8 @@ def test_task_output_is_replays_output_compressed_and_deterministic(
     again = process_log(job(log, tmp_path / "r2", truth=truth_for(log))).row
     for name in ("output_log", "output_csv"):
         assert (tmp_path / "r2" / again[name]).read_bytes() == (run1 / row[name]).read_bytes()
-    assert {k: v for k, v in again.items() if k != "wall_time_s"} == {
-        k: v for k, v in row.items() if k != "wall_time_s"}
+    assert {k: v for k, v in again.items() if k not in RUN_TO_RUN_COLUMNS} == {
+        k: v for k, v in row.items() if k not in RUN_TO_RUN_COLUMNS}
     assert not [p for p in run1.rglob("*") if PARTIAL_MARK in p.name]
 
 
@@ -369,6 +369,43 @@ def test_cli_errors_have_their_exit_codes(tmp_path: Path, corpus: Corpus) -> Non
     assert main(["corpus", "diff", str(tmp_path), str(tmp_path)]) == 2
     assert main(["corpus", "report", str(tmp_path)]) == 2
     assert not (tmp_path / "run" / "results").exists()
+
+
+def test_a_log_whose_workers_keep_dying_is_a_failed_row_not_kept(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import types
+
+    import distributed
+
+    from rtrate.corpus import run as corpus_run
+    from rtrate.corpus.task import TaskResult
+
+    class Future:
+        def __init__(self, key: str, outcome: object) -> None:
+            self.key, self.outcome = key, outcome
+
+        def result(self) -> object:
+            if isinstance(self.outcome, Exception):
+                raise self.outcome
+            return self.outcome
+
+        def release(self) -> None:
+            pass
+
+    died = distributed.KilledWorker("k", types.SimpleNamespace(address="tcp://127.0.0.1:9"), 3)
+    fine = (TaskResult({"status": "ok", "sensor_frames": 10}), "tcp://127.0.0.1:8")
+
+    class Client:
+        def map(self, fn: object, jobs: list[LogJob], key: list[str], pure: bool) -> list[Future]:
+            return [Future(k, died if i == 0 else fine) for i, k in enumerate(key)]
+
+    monkeypatch.setattr(distributed, "as_completed", iter)
+    jobs = [job(tmp_path / f"{n}.log", tmp_path / "run") for n in ("a", "b")]
+    results, _ = corpus_run._execute(Client(), jobs, None)
+    row, worker, cached = results[0]
+    assert row["status"] == "failed" and "died too many times" in row["reason"]
+    assert "tcp://127.0.0.1:9" in row["reason"] and (worker, cached) == (None, False)
+    assert results[1][0]["status"] == "ok"
 
 
 def test_progress_bar_counts_logs_and_frame_rate() -> None:

@@ -166,7 +166,10 @@ def _execute(
 
 
 def _deaths(err: Exception) -> str:
-    text = str(err)
+    try:
+        text = str(err)
+    except Exception:  # noqa: BLE001 - a message that cannot be rendered is no reason to stop
+        text = ""
     return "too many times" if not text else f"too many times ({text})"
 
 

@@ -2,8 +2,8 @@
 
 Rows are sorted by input path and the columns are fixed (rejections by verdict and
 BRAKE_RATE outputs by status each get one column per kind, 0 when none), so two runs over
-the same corpus give tables that compare column by column; only ``wall_time_s`` and
-``worker`` differ from run to run. A log whose content equals an earlier one's (same
+the same corpus give tables that compare column by column; only ``wall_time_s``,
+``cpu_time_s`` and ``worker`` differ from run to run. A log whose content equals an earlier one's (same
 sha256) names it in ``duplicate_of``. Counts of a failed log are empty (null), not 0.
 """
 
@@ -25,7 +25,7 @@ from rtrate.values import RateStatus
 
 PARQUET_NAME = "summary.parquet"
 CSV_NAME = "summary.csv"
-RUN_TO_RUN_COLUMNS = ("wall_time_s", "worker")  # the only columns that vary between runs
+RUN_TO_RUN_COLUMNS = ("wall_time_s", "cpu_time_s", "worker")  # vary from run to run
 
 REJECTIONS = tuple(v.value for v in Verdict if v not in (Verdict.VALID, Verdict.IGNORED)) + (
     "implausible_p_i", "unpaired_pd")
@@ -42,7 +42,7 @@ _MIDDLE: tuple[tuple[str, str], ...] = (
     ("diag_frames", _I), ("availability", _F), ("peak_abs_rate_kpa_s", _F),
     ("filter_resets", _I), ("estimate_restarts", _I), ("health_bits", _I), ("health_flags", _S),
     ("t_first_s", _F), ("t_last_s", _F), ("duration_s", _F),
-    ("wall_time_s", _F), ("worker", _S),
+    ("wall_time_s", _F), ("cpu_time_s", _F), ("worker", _S),
     ("rtrate_version", _S), ("config_hash", _S), ("estimator", _S),
     ("output_log", _S), ("output_csv", _S), ("output_sha256", _S),
     ("truth_path", _S), ("truth_sha256", _S),

@@ -89,7 +89,7 @@ class _Failed(Exception):
 
 def process_log(job: LogJob) -> TaskResult:
     """Replay one log into RUN_DIR, or find its result there; never raises for the log's sake."""
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.thread_time()
     row: dict[str, Any] = {
         "input_path": job.input_path, "input_size_bytes": None, "input_sha256": None,
         "status": "failed", "reason": "", "rtrate_version": job.version,
@@ -119,6 +119,7 @@ def process_log(job: LogJob) -> TaskResult:
     except Exception as err:  # noqa: BLE001 - a bug must fail the row, not the whole run
         row["reason"] = f"internal error: {type(err).__name__}: {err}"
     row["wall_time_s"] = time.perf_counter() - started
+    row["cpu_time_s"] = time.thread_time() - cpu_started  # this task's own CPU time
     if row["status"] == "ok" or cache:
         key = result_key(row["input_sha256"], job.config_hash, job.version)
         _write_result(Path(job.run_dir), key, row)
