@@ -363,6 +363,8 @@ def test_cli_errors_have_their_exit_codes(tmp_path: Path, corpus: Corpus) -> Non
     assert main(["corpus", "run", str(tmp_path / "missing"), "--out", out]) == 2
     assert main(["corpus", "run", str(corpus.root), "--out", out, "--workers", "0"]) == 2
     assert main(["corpus", "run", str(corpus.root), "--out", out, "--scheduler", "host"]) == 2
+    assert main(["corpus", "run", str(corpus.root), "--out", out,
+                 "--scheduler", "tcp://[bad"]) == 2
     bad = tmp_path / "bad.yaml"
     bad.write_text(BUNDLED_CONFIG_PATH.read_text().replace("tube_length_m", "tube_lenght_m"))
     assert main(["corpus", "run", str(corpus.root), "--out", out, "--config", str(bad)]) == 78

@@ -206,6 +206,8 @@ def _client(scheduler: str | None, workers: int | None, debug: bool) -> Iterator
             else:
                 try:
                     client = stack.enter_context(distributed.Client(scheduler, timeout="30s"))
+                except ValueError as err:
+                    raise UsageError(f"--scheduler {scheduler}: {err}") from err
                 except (OSError, TimeoutError) as err:
                     raise RtrateError(f"cannot reach the Dask scheduler at {scheduler}: "
                                       f"{err}") from err

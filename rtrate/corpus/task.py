@@ -122,7 +122,11 @@ def process_log(job: LogJob) -> TaskResult:
     row["cpu_time_s"] = time.thread_time() - cpu_started  # this task's own CPU time
     if row["status"] == "ok" or cache:
         key = result_key(row["input_sha256"], job.config_hash, job.version)
-        _write_result(Path(job.run_dir), key, row)
+        try:
+            _write_result(Path(job.run_dir), key, row)
+        except OSError as err:  # RUN_DIR full or not writable from this worker
+            row.update(status="failed", reason=f"cannot write the result into {job.run_dir}: "
+                                               f"{err.strerror or err}")
     return TaskResult(row)
 
 
