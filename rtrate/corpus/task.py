@@ -147,6 +147,9 @@ def _replay_into(job: LogJob, key: str) -> dict[str, Any]:
         except OSError as err:
             raise _Failed(f"{err.filename or job.input_path}: {err.strerror or err}",
                           cache=False) from err
+        if summary.stopped is not None:  # cut or unreadable beyond some point: not the whole log
+            raise _Failed(f"{job.input_path}: cannot read to its end ({summary.frames_read} "
+                          f"frames read): {summary.stopped}", cache=True)
         if summary.frames_read == 0:
             first = (f"; first: {_clip(summary.bad_line_reports[0])}"
                      if summary.bad_line_reports else "")
