@@ -67,6 +67,28 @@ def test_evaluate_and_plot_with_a_bad_truth_csv(
     assert not (tmp_path / "p.png").exists()
 
 
+_HEADER = b"t_s,p_i_kpa,p_d_kpa,p_b_kpa,dpdt_kpa_s,temperature_c,status\n"
+
+
+@pytest.mark.parametrize(("content", "fragment"), [
+    (b"t_s,dpb_dt_pa_s\n1,2\n", "r.csv: not a replay CSV (`rtrate replay --csv`): line 1 lacks"),
+    (_HEADER + b"1,2,3,4\n", "r.csv:2: expected 7 columns as in line 1"),
+    (_HEADER + b"1,2,3,4,5,6,VALID,8\n", "r.csv:2: expected 7 columns as in line 1"),
+    (_HEADER + b"1,2,3,4,5,6,VALID\n2,2,3,4,five,6,VALID\n", "r.csv:3: expected numbers"),
+    (_HEADER + b"1,2,3,4\xff,5,6,VALID\n", "cannot read replay CSV"),
+])
+def test_evaluate_and_plot_with_a_bad_replay_csv(
+        tmp_path: Path, runs: tuple[Path, Path], capsys: pytest.CaptureFixture[str],
+        content: bytes, fragment: str) -> None:
+    """Before: a KeyError's bare column name ("cannot read replay CSV: 'p_d_kpa'"), a short
+    row read as NaN, a UnicodeDecodeError traceback."""
+    rep = tmp_path / "r.csv"
+    rep.write_bytes(content)
+    _fails(["evaluate", str(rep), str(runs[1])], cli.EXIT_ERROR, fragment, capsys)
+    _fails(["plot", str(rep), str(runs[1]), "--output", str(tmp_path / "p.png")],
+           cli.EXIT_ERROR, fragment, capsys)
+
+
 def test_evaluate_with_a_bad_sidecar(tmp_path: Path, runs: tuple[Path, Path],
                                      capsys: pytest.CaptureFixture[str]) -> None:
     truth = tmp_path / "t.csv"

@@ -141,19 +141,35 @@ class Estimates:
     published: np.ndarray  # bool: VALID or DEGRADED
 
 
+REPLAY_COLUMNS = ("t_s", "p_i_kpa", "p_d_kpa", "p_b_kpa", "dpdt_kpa_s", "temperature_c", "status")
+
+
 def load_estimates(replay_csv: Path) -> Estimates:
-    """Read a replay CSV (`rtrate replay --csv`)."""
+    """Read a replay CSV (`rtrate replay --csv`); RtrateError naming the file and line."""
     t, rate, pressure, ok = [], [], [], []
     try:
-        with replay_csv.open(newline="") as fh:
-            for row in csv.DictReader(fh):
-                if not row["p_d_kpa"]:
-                    continue  # keep-alive: no measurement behind it
-                t.append(float(row["t_s"]))
-                rate.append(float(row["dpdt_kpa_s"]) * 1e3 if row["dpdt_kpa_s"] else np.nan)
-                pressure.append(float(row["p_b_kpa"]) * 1e3 if row["p_b_kpa"] else np.nan)
-                ok.append(row["status"] in PUBLISHED)
-    except (OSError, KeyError, ValueError) as err:
+        with replay_csv.open(newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in REPLAY_COLUMNS if c not in (reader.fieldnames or ())]
+            if missing:
+                raise RtrateError(
+                    f"{replay_csv}: not a replay CSV (`rtrate replay --csv`): line 1 lacks the "
+                    f"column{'s' if len(missing) > 1 else ''} {', '.join(missing)}")
+            for row in reader:
+                if None in row or None in row.values():  # a long row's rest / a short row's gaps
+                    raise RtrateError(f"{replay_csv}:{reader.line_num}: expected "
+                                      f"{len(reader.fieldnames or ())} columns as in line 1")
+                try:
+                    if not row["p_d_kpa"]:
+                        continue  # keep-alive: no measurement behind it
+                    t.append(float(row["t_s"]))
+                    rate.append(float(row["dpdt_kpa_s"]) * 1e3 if row["dpdt_kpa_s"] else np.nan)
+                    pressure.append(float(row["p_b_kpa"]) * 1e3 if row["p_b_kpa"] else np.nan)
+                    ok.append(row["status"] in PUBLISHED)
+                except ValueError as err:
+                    raise RtrateError(f"{replay_csv}:{reader.line_num}: expected numbers in "
+                                      f"t_s, dpdt_kpa_s, p_b_kpa ({err})") from err
+    except (OSError, UnicodeDecodeError) as err:
         raise RtrateError(f"{replay_csv}: cannot read replay CSV: {err}") from err
     return Estimates(np.asarray(t), np.asarray(rate), np.asarray(pressure), np.asarray(ok, dtype=bool))
 

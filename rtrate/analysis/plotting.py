@@ -81,13 +81,14 @@ def plot_comparison(replay_csv: Path, truth_csv: Path, out_png: Path, title: str
     plt = require_matplotlib()
     check_figure_path(out_png, "--output")
     truth: Truth = load_truth(truth_csv)
+    estimates = load_estimates(replay_csv)  # checks the file line by line, names what is wrong
     try:
         rep = _replay_columns(replay_csv)
     except (OSError, KeyError, ValueError) as err:
         raise RtrateError(f"{replay_csv}: cannot read replay CSV: {err}") from err
     if rep["t"].size == 0:
         raise RtrateError(f"{replay_csv}: no estimate rows to plot")
-    acc = accuracy(load_estimates(replay_csv), truth)
+    acc = accuracy(estimates, truth)
     t0 = truth.t_s[0]
     tt = truth.t_s - t0
     te = rep["t"] - t0
