@@ -69,6 +69,8 @@ from typing import Any
 
 import pytest
 
+from rtrate.config.model import load_config
+from rtrate.pipeline.setup import SENSOR_RANGE_MARGIN
 from tests.support.vcan import (
     CAN_EFF_FLAG,
     CAN_FRAME,
@@ -462,7 +464,11 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     # One BRAKE_RATE frame per PD sample (paired with a PI sample within max_skew).
     statuses = Counter(rate_status(f.data) for f in live if f.can_id == RATE_ID)
     pd_frames = sum(1 for f in received if f.can_id == PD_ID)
-    assert replay.estimates == pd_frames - replay.unpaired, replay.summary
+    # ... except those beyond the differential sensor's range (a valve-opening spike): rejected
+    pd_limit_kpa = (load_config(config).device.pd_full_scale_pa * (1 + SENSOR_RANGE_MARGIN) / 1e3)
+    beyond = sum(1 for f in received if f.can_id == PD_ID
+                 and abs(db.decode_message(PD_ID, f.data)["PD_Pressure"]) > pd_limit_kpa + 1e-9)
+    assert replay.estimates == pd_frames - replay.unpaired - beyond, replay.summary
     assert statuses[VALID] + statuses[DEGRADED] > pd_frames // 2, statuses
     assert int(stopped["ok"]) == replay.accepted
     assert replay.sensor_frames == len(received)
