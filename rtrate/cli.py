@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 from rtrate import __version__
 from rtrate.errors import ConfigError, DbcError, LogFormatError, RtrateError, UsageError
+from rtrate.journal import ArgumentParser, error, setup_logging
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -25,13 +26,14 @@ log = logging.getLogger("rtrate")
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    from rtrate import replay
+    from rtrate import defaults, replay
     from rtrate.analysis import cli as analysis_cli
     from rtrate.calib import cli as calib_cli
     from rtrate.daemon import cli as daemon_cli
     from rtrate.sim import cli as sim_cli
 
-    parser = argparse.ArgumentParser(
+    # rtrate.journal's parser: usage errors reach the journal at err priority under systemd
+    parser = ArgumentParser(
         prog="rtrate",
         description="Brake pressure change rate from a laminar tube and an isothermal container "
         "(Hu et al., Sensors 2022) over SocketCAN.",
@@ -40,7 +42,7 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default=None)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     # each package registers its own subcommands (and imports its heavy parts only when run)
-    for package in (analysis_cli, replay, sim_cli, daemon_cli, calib_cli):
+    for package in (analysis_cli, replay, sim_cli, daemon_cli, calib_cli, defaults):
         package.register(sub)
     return parser
 
@@ -49,34 +51,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `rtrate` console script."""
     parser = _build_parser()
     args = parser.parse_args(argv)
-    level = args.log_level or "info"
-    logging.basicConfig(
-        level=getattr(logging, level.upper()), stream=sys.stderr,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    # stderr; under systemd every line carries its journal priority (rtrate.journal), so
+    # the fatal errors below, tracebacks and warnings are found by journalctl -p
+    setup_logging(args.log_level or "info")
     try:
         return int(args.func(args))
     except ConfigError as err:
-        print(f"rtrate: config error: {err}", file=sys.stderr)
+        error(f"rtrate: config error: {err}")
         return EXIT_CONFIG
     except DbcError as err:
-        print(f"rtrate: DBC error: {err}", file=sys.stderr)
+        error(f"rtrate: DBC error: {err}")
         return EXIT_CONFIG
     except UsageError as err:
-        print(f"rtrate: usage error: {err}", file=sys.stderr)
+        error(f"rtrate: usage error: {err}")
         return EXIT_USAGE
     except LogFormatError as err:
         if err.line_number == 0:  # the file as a whole: missing, unreadable, unknown format
-            print(f"rtrate: error: {err}", file=sys.stderr)
+            error(f"rtrate: error: {err}")
             return EXIT_ERROR
-        print(f"rtrate: malformed input: {err}", file=sys.stderr)
+        error(f"rtrate: malformed input: {err}")
         return EXIT_STRICT
     except RtrateError as err:
-        print(f"rtrate: error: {err}", file=sys.stderr)
+        error(f"rtrate: error: {err}")
         return EXIT_ERROR
     except OSError as err:
         where = f" {err.filename}" if err.filename else ""
-        print(f"rtrate: error:{where}: {err.strerror or err}", file=sys.stderr)
+        error(f"rtrate: error:{where}: {err.strerror or err}")
         return EXIT_ERROR
     except KeyboardInterrupt:
         return 130

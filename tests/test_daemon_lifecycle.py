@@ -18,11 +18,11 @@ import pytest
 
 from rtrate import cli
 from rtrate.config.model import Config, load_config
-from rtrate.daemon.cli import JournalFormatter
 from rtrate.daemon.runtime import Cause
 from rtrate.daemon.sdnotify import SdNotifier
 from rtrate.daemon.service import Service
 from rtrate.daemon.signals import Control, installed
+from rtrate.journal import JournalFormatter
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame
 from tests.support.fakes import RATE_ID, START, FakeClock, Medium, unique_channel, write_config

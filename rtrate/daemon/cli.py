@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
-import os
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -25,38 +24,11 @@ from rtrate.config.model import (
 )
 from rtrate.errors import ConfigError
 
-# syslog priorities for journald's "<N>" line prefixes (sd-daemon(3))
-_SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
-                    logging.CRITICAL: 2}
-
-
-class JournalFormatter(logging.Formatter):
-    """Prefixes each record with ``<N>`` so journald stores its priority (journalctl -p)."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        """``<priority>name: message``."""
-        return f"<{_SYSLOG_PRIORITY.get(record.levelno, 6)}>{super().format(record)}"
-
-
-def _stderr_is_journal() -> bool:
-    """True when stderr is the journal stream systemd named in ``$JOURNAL_STREAM``."""
-    value = os.environ.get("JOURNAL_STREAM", "")
-    try:
-        device, inode = (int(part) for part in value.split(":"))
-        st = os.fstat(sys.stderr.fileno())
-    except (ValueError, OSError):
-        return False
-    return st.st_dev == device and st.st_ino == inode
-
 
 def _configure_logging(level: str) -> None:
-    """Set the level; under journald give stderr records ``<N>`` priority prefixes."""
-    root = logging.getLogger()
-    root.setLevel(getattr(logging, level.upper()))
-    if _stderr_is_journal():
-        for handler in root.handlers:
-            if isinstance(handler, logging.StreamHandler) and handler.stream is sys.stderr:
-                handler.setFormatter(JournalFormatter("%(name)s: %(message)s"))
+    """Set the root level (rtrate.cli.main set up the handler and, under systemd, the
+    journal priorities: rtrate.journal)."""
+    logging.getLogger().setLevel(getattr(logging, level.upper()))
 
 
 def _freeze_heap() -> None:
