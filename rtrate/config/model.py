@@ -12,6 +12,7 @@ from typing import Any
 
 import yaml
 
+from rtrate import defaults
 from rtrate.config.schema import Section, load_yaml
 from rtrate.errors import ConfigError
 from rtrate.physics import (
@@ -24,7 +25,7 @@ from rtrate.physics import (
 )
 
 DEFAULT_CONFIG_PATH = Path("/etc/rtrate/rtrate.yaml")
-BUNDLED_CONFIG_PATH = Path(__file__).resolve().parents[2] / "config" / "rtrate.yaml"
+BUNDLED_CONFIG_PATH = defaults.BUNDLED_CONFIG_PATH  # the checkout's, or the wheel's package data
 ESTIMATORS = ("isothermal", "kalman")
 RATE_OUTPUTS = ("dpi_dt", "dpb_dt")
 LOG_LEVELS = ("debug", "info", "warning", "error")

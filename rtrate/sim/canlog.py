@@ -16,13 +16,14 @@ from types import MappingProxyType
 import cantools
 import numpy as np
 
+from rtrate.defaults import BUNDLED_DBC_PATH
 from rtrate.errors import DbcError
 from rtrate.matrix.e2e import e2e_crc
 from rtrate.sim.params import BackgroundParams
 from rtrate.sim.sensors import SensorStream
 from rtrate.values import CanFrame
 
-DEFAULT_DBC_PATH = Path(__file__).resolve().parents[2] / "dbc" / "rtrate.dbc"
+DEFAULT_DBC_PATH = BUNDLED_DBC_PATH  # checkout or wheel: rtrate.defaults
 MAX_VALID_RAW = 0xFAFF
 SENSOR_MESSAGES = MappingProxyType({
     "pi": ("PI_SENSOR", "PI_Pressure", "PI_Counter", "PI_CRC"),
