@@ -42,6 +42,7 @@ import math
 import numpy as np
 
 from rtrate.config.model import Config
+from rtrate.errors import UsageError
 from rtrate.estimators.kalman.core import ContainerEKF
 from rtrate.estimators.kalman.health import (
     DEGRADING_BITS,
@@ -75,6 +76,31 @@ from rtrate.values import Estimate, Health, Measurement
 
 _SHIFT_ERROR = 0.05  # relative error of the PI-time shift ∫ṗ dt
 _NIS_ALPHA = 0.02  # EMA weight of the normalised innovation squared
+REFERENCE_CORES = ("filterpy-ekf", "filterpy-ukf")
+REFERENCE_EXTRA = "reference"  # the extra of pyproject.toml that brings filterpy
+
+
+def reference_core(name: str) -> type[ContainerEKF]:
+    """The filterpy core ``name`` (rtrate.estimators.kalman.reference), imported on demand.
+
+    filterpy (with scipy and matplotlib) is not installed with rtrate itself: it is the
+    ``reference`` extra. Without it this raises a UsageError saying so, instead of a
+    ModuleNotFoundError from deep inside the estimator.
+    """
+    if name not in REFERENCE_CORES:
+        raise UsageError(f"unknown Kalman core {name!r} (expected one of: lean, "
+                         f"{', '.join(REFERENCE_CORES)})")
+    try:
+        from rtrate.estimators.kalman.reference import CORES
+    except ModuleNotFoundError as err:
+        if (err.name or "").partition(".")[0] != "filterpy":
+            raise
+        raise UsageError(
+            f"the Kalman core {name!r} runs on filterpy, which is not installed: it comes with "
+            f"rtrate's {REFERENCE_EXTRA!r} extra (pip install 'rtrate[{REFERENCE_EXTRA}]'); "
+            f"the lean core needs neither") from None
+    core: type[ContainerEKF] = CORES[name]
+    return core
 
 
 class KalmanEstimator:
@@ -101,11 +127,7 @@ class KalmanEstimator:
             compressible=kc.compressible_flow, tube_gas_temperature=kc.tube_gas_temperature,
             tube_nusselt=kc.tube_nusselt, gas_conductivity_w_m_k=kc.tube_gas_conductivity_w_m_k,
         )
-        core_class = ContainerEKF
-        if core != "lean":
-            from rtrate.estimators.kalman.reference import CORES
-
-            core_class = CORES[core]
+        core_class = ContainerEKF if core == "lean" else reference_core(core)
         self._chamber_model = kc.tube_gas_temperature == "ntu"
         self._sensor = config.can.theta_i is not None  # TI_SENSOR configured
         self.ekf = core_class(
