@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.machinery
 import importlib.util
+import shlex
 import shutil
 import subprocess
 import sys
@@ -66,7 +67,8 @@ REQUIRED = {
     "RestartSec": "1s",
     "RestartPreventExitStatus": "78",
     "TimeoutStopSec": "3s",
-    "ExecReload": "/bin/kill -HUP $MAINPID",
+    "ExecReload": """/bin/sh -c 'kill -HUP "$$MAINPID"'""",
+    "TimeoutStartSec": "60s",
     "DynamicUser": "yes",
     "CapabilityBoundingSet": "",
     "AmbientCapabilities": "",
@@ -175,6 +177,39 @@ def test_both_units_share_one_hardening_set() -> None:
         return [(k, v) for k, v in _read(name)["Service"] if k not in per_instance]
 
     assert service("rtrate.service") == service("rtrate@.service")
+
+
+def _exec_argv(value: str) -> list[str]:
+    """An Exec*= line as systemd runs it: quoted words, ``$$`` a literal ``$``.
+
+    Only what the units use; a ``$VAR`` or ``${VAR}`` systemd would expand fails the test.
+    """
+    words = shlex.split(value)
+    for word in words:
+        assert "$" not in word.replace("$$", ""), f"systemd would expand {word!r}"
+    return [word.replace("$$", "$") for word in words]
+
+
+@pytest.mark.parametrize("name", UNITS)
+def test_exec_reload_sends_sighup_without_procps_or_path(name: str, tmp_path: Path) -> None:
+    # Debian minbase has no /bin/kill (procps); the command may only use /bin/sh, which
+    # is essential, and its builtin kill. systemd puts MAINPID into its environment.
+    argv = _exec_argv(_last(_read(name), "Service", "ExecReload") or "")
+    assert argv[0] == "/bin/sh"
+    with subprocess.Popen(
+            [sys.executable, "-c", "import signal, sys, time\n"
+             "signal.signal(signal.SIGHUP, lambda *_: sys.exit(42))\n"
+             "print('ready', flush=True)\ntime.sleep(60)\n"],
+            stdout=subprocess.PIPE, text=True) as child:
+        try:
+            assert child.stdout is not None and child.stdout.readline() == "ready\n"
+            done = subprocess.run(argv, env={"MAINPID": str(child.pid), "PATH": str(tmp_path)},
+                                  capture_output=True, text=True, timeout=30, check=False)
+            assert done.returncode == 0, done.stderr
+            assert child.wait(timeout=30) == 42
+        finally:
+            if child.poll() is None:
+                child.kill()
 
 
 @pytest.mark.parametrize("name", UNITS)
