@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 
-.PHONY: test test-vcan bench-vcan demo demo-offline lint bench clean
+.PHONY: test test-vcan test-systemd bench-vcan demo demo-offline lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,12 @@ test: $(STAMP)
 # qemu VM (tools/vcan-vm; kernel and initramfs cached under .cache/vcan-vm).
 test-vcan: $(STAMP)
 	tools/vcan-vm -- $(abspath $(BIN)/python) -m pytest tests/vcan -q -p no:cacheprovider
+
+# The units under systemd as PID 1: a minimal Debian 12 image (cached under
+# .cache/systemd-vm), rtrate installed from its wheel as systemd/README.md says, booted in
+# qemu; one PASS/FAIL line per check (tools/systemd-vm, tests/systemd/guest-test.sh).
+test-systemd: $(STAMP)
+	tools/systemd-vm --python $(abspath $(BIN)/python)
 
 # The live path's real-time goals on real SocketCAN (in the VM where the host has no CAN):
 # rtrate run beside a raw-socket floor facing the same canplayer traffic (CPU per sensor
