@@ -197,9 +197,9 @@ def test_exec_reload_sends_sighup_without_procps_or_path(name: str, tmp_path: Pa
     argv = _exec_argv(_last(_read(name), "Service", "ExecReload") or "")
     assert argv[0] == "/bin/sh"
     with subprocess.Popen(
-            [sys.executable, "-c", "import signal, sys, time\n"
+            [sys.executable, "-c", ("import signal, sys, time\n"
              "signal.signal(signal.SIGHUP, lambda *_: sys.exit(42))\n"
-             "print('ready', flush=True)\ntime.sleep(60)\n"],
+             "print('ready', flush=True)\ntime.sleep(60)\n")],
             stdout=subprocess.PIPE, text=True) as child:
         try:
             assert child.stdout is not None and child.stdout.readline() == "ready\n"

@@ -105,12 +105,12 @@ def test_the_wheel_installed_in_a_fresh_venv_runs_without_path_arguments(tmp_pat
 
     lean = subprocess.run(
         [str(venv / "bin/python"), "-c",
-         "import importlib.util as u\n"
+         ("import importlib.util as u\n"
          "print(*[m for m in ('filterpy', 'scipy', 'matplotlib') if u.find_spec(m)])\n"
          "from rtrate.config.model import BUNDLED_CONFIG_PATH, load_config\n"
          "from rtrate.estimators.kalman.estimator import KalmanEstimator\n"
          "try:\n    KalmanEstimator(load_config(BUNDLED_CONFIG_PATH), core='filterpy-ekf')\n"
-         "except Exception as err:\n    print(type(err).__name__, err)\n"],
+         "except Exception as err:\n    print(type(err).__name__, err)\n")],
         capture_output=True, text=True, env=env, cwd=work, timeout=300, check=False)
     assert lean.returncode == 0, lean.stderr
     found, message = lean.stdout.split("\n", 1)

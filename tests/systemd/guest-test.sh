@@ -22,7 +22,7 @@ PASSES=0
 FAILS=0
 STATE=/run/rtrate-test # what one check leaves for a later one (each runs in a subshell)
 mkdir -p "$STATE"
-export SYSTEMD_PAGER= SYSTEMD_COLORS=0 LC_ALL=C.UTF-8 PATH=/usr/sbin:/usr/bin:/sbin:/bin
+export SYSTEMD_PAGER='' SYSTEMD_COLORS=0 LC_ALL=C.UTF-8 PATH=/usr/sbin:/usr/bin:/sbin:/bin
 
 up() { cut -d' ' -f1 /proc/uptime; }
 since() { awk -v a="$1" -v b="$(up)" 'BEGIN { printf "%.1f", b - a }'; }
@@ -169,7 +169,7 @@ check_units_installed_unchanged() {
 }
 
 check_start_waits_for_ready() {
-    local c t0 pid state first_seen= START_PID ready_ln running_ln early exec_us active_us
+    local c t0 pid state first_seen='' START_PID ready_ln running_ln early exec_us active_us
     c=$(cursor)
     trap 'systemd-analyze log-level info' EXIT
     systemd-analyze log-level debug # PID 1 logs each notification and state change
@@ -395,7 +395,11 @@ check_config_error_is_78_without_restart() {
     wait_until 300 is_state "$UNIT" failed/failed || fail "state $(prop "$UNIT" ActiveState)/$(prop "$UNIT" SubState)"
     [ "$(prop "$UNIT" ExecMainStatus)" = 78 ] || fail "exit status $(prop "$UNIT" ExecMainStatus)"
     systemctl status --no-pager --full -n 0 "$UNIT" >"$STATE/status.txt"
-    grep -q "status=78/CONFIG" "$STATE/status.txt" || { cat "$STATE/status.txt"; fail "systemctl status lacks status=78/CONFIG"; }
+    # systemd 252's status prints the number; PID 1's log line names it (EX_CONFIG)
+    grep -q "Main PID: .*(code=exited, status=78" "$STATE/status.txt" ||
+        { cat "$STATE/status.txt"; fail "systemctl status lacks status=78"; }
+    journal_has "$c" "Main process exited, code=exited, status=78/CONFIG" -u "$UNIT" ||
+        fail "no 'status=78/CONFIG' in the journal"
     n1=$(prop "$UNIT" NRestarts)
     pid1=$(prop "$UNIT" ExecMainPID)
     sleep 5 # five RestartSec=1s
@@ -407,7 +411,7 @@ check_config_error_is_78_without_restart() {
     line=$(err_journal "$UNIT" | grep -F "rtrate: config error: device.tube_lenght_m" | tail -n 1)
     cp "$GOOD" "$CONF"
     systemctl reset-failed "$UNIT"
-    detail "status=78/CONFIG, not restarted within 5 s; journalctl -p err: ${line:0:130}"
+    detail "'Main process exited, code=exited, status=78/CONFIG' (systemctl status: status=78), not restarted within 5 s; journalctl -p err: ${line:0:130}"
 }
 
 check_plain_unit() {
