@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rtrate import defaults
 from rtrate.config.schema import Section, describe, load_yaml, shown
 from rtrate.errors import ConfigError
 from rtrate.physics import (
@@ -23,7 +24,7 @@ from rtrate.physics import (
 from rtrate.textfiles import CONFIG_MAX_BYTES, decode_utf8, read_bounded
 
 DEFAULT_CONFIG_PATH = Path("/etc/rtrate/rtrate.yaml")
-BUNDLED_CONFIG_PATH = Path(__file__).resolve().parents[2] / "config" / "rtrate.yaml"
+BUNDLED_CONFIG_PATH = defaults.BUNDLED_CONFIG_PATH  # the checkout's, or the wheel's package data
 ESTIMATORS = ("isothermal", "kalman")
 RATE_OUTPUTS = ("dpi_dt", "dpb_dt")
 LOG_LEVELS = ("debug", "info", "warning", "error")
