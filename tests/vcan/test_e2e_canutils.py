@@ -465,16 +465,19 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     statuses = Counter(rate_status(f.data) for f in live if f.can_id == RATE_ID)
     pd_frames = sum(1 for f in received if f.can_id == PD_ID)
     # ... except those beyond the differential sensor's range (a valve-opening spike): rejected
-    pd_limit_kpa = (load_config(config).device.pd_full_scale_pa * (1 + SENSOR_RANGE_MARGIN) / 1e3)
-    beyond = sum(1 for f in received if f.can_id == PD_ID
-                 and abs(db.decode_message(PD_ID, f.data)["PD_Pressure"]) > pd_limit_kpa + 1e-9)
-    assert replay.estimates == pd_frames - replay.unpaired - beyond, replay.summary
+    device = load_config(config).device
+    widen_kpa = (1 + SENSOR_RANGE_MARGIN) / 1e3
+    beyond_pd = sum(1 for f in received if f.can_id == PD_ID and abs(db.decode_message(
+        PD_ID, f.data)["PD_Pressure"]) > device.pd_full_scale_pa * widen_kpa + 1e-9)
+    beyond_pi = sum(1 for f in received if f.can_id == PI_ID and db.decode_message(
+        PI_ID, f.data)["PI_Pressure"] > device.pi_max_pa * widen_kpa + 1e-9)
+    assert replay.estimates == pd_frames - replay.unpaired - beyond_pd, replay.summary
     assert statuses[VALID] + statuses[DEGRADED] > pd_frames // 2, statuses
     assert int(stopped["ok"]) == replay.accepted
     assert replay.sensor_frames == len(received)
     rx = _last_diag(live, db, 1)
     assert rx["DIAG_RxSensorFrames"] == replay.accepted % 64000
-    assert rx["DIAG_LostFrames"] == 0 and rx["DIAG_RxRejected"] == 0
+    assert rx["DIAG_LostFrames"] == 0 and rx["DIAG_RxRejected"] == beyond_pi + beyond_pd
     bus_rate = ""
     if tx_before is not None and tx_after is not None:
         bus_rate = f"; {(tx_after - tx_before) / play_s:.0f} frames/s on the bus while playing"
