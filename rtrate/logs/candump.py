@@ -218,13 +218,21 @@ def _parse_full(
         data = bytes.fromhex(payload)
     except ValueError:
         raise _Bad(f"data '{payload}' is not hex digits") from None
+    return _kept(timestamp, raw_id, data, is_extended, chan, is_error, is_remote, is_fd,
+                 channel, id_filter)
+
+
+
+def _kept(timestamp: float, raw_id: int, data: bytes, is_extended: bool, chan: str,
+          is_error: bool, is_remote: bool, is_fd: bool, channel: str | None,
+          id_filter: frozenset[int] | None) -> CanFrame | Marker:
+    """A parsed line's frame, or why it is not replayed (both line formats end here)."""
     _check_length(data, is_fd)
     if channel is not None and chan != channel:
         return Marker.OTHER_CHANNEL
     if id_filter is not None and not is_error and raw_id not in id_filter:
         return Marker.SKIPPED
     return CanFrame(timestamp, raw_id, data, is_extended, chan, is_error, is_remote, is_fd)
-
 
 def _frame_id(id_txt: str) -> tuple[int, bool, bool]:
     """(bare id, extended, error frame) of a 3- or 8-digit hex id; raises _Bad."""
@@ -305,12 +313,8 @@ def _parse_long(
     # candump -a adds "'<ascii>'", candump -e "ERRORFRAME" behind the data
     if rest and not (rest[0][:1] == "'" and rest[-1][-1:] == "'") and rest != ["ERRORFRAME"]:
         raise _Bad(f"unexpected text after the data: '{' '.join(rest)}'")
-    _check_length(data, is_fd)
-    if channel is not None and chan != channel:
-        return Marker.OTHER_CHANNEL
-    if id_filter is not None and not is_error and raw_id not in id_filter:
-        return Marker.SKIPPED
-    return CanFrame(timestamp, raw_id, data, is_extended, chan, is_error, is_remote, is_fd)
+    return _kept(timestamp, raw_id, data, is_extended, chan, is_error, is_remote, is_fd,
+                 channel, id_filter)
 
 
 def parse_candump_line(
