@@ -76,6 +76,18 @@ def finite_difference_kpa_s(t_s: np.ndarray, p_kpa: np.ndarray) -> np.ndarray:
     return rate
 
 
+def save_figure(plt: Any, fig: Any, path: Path) -> Path:
+    """Lay out, write and close ``fig``; RtrateError naming ``path`` if it cannot be written."""
+    fig.tight_layout()
+    try:
+        fig.savefig(path, dpi=110)
+    except OSError as err:
+        raise RtrateError(f"{path}: cannot write the plot: {err.strerror or err}") from err
+    finally:
+        plt.close(fig)
+    return path
+
+
 def plot_comparison(replay_csv: Path, truth_csv: Path, out_png: Path, title: str | None = None) -> Path:
     """Write the comparison figure; returns its path."""
     plt = require_matplotlib()
@@ -121,11 +133,4 @@ def plot_comparison(replay_csv: Path, truth_csv: Path, out_png: Path, title: str
     ax.set_xlabel("time / s")
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    try:
-        fig.savefig(out_png, dpi=110)
-    except OSError as err:
-        raise RtrateError(f"{out_png}: cannot write plot: {err.strerror or err}") from err
-    finally:
-        plt.close(fig)
-    return out_png
+    return save_figure(plt, fig, out_png)

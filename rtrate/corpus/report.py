@@ -149,7 +149,7 @@ def _distribution(values: list[float]) -> dict[str, float]:
 
 def plot_fleet(run_dir: Path, output: Path) -> None:
     """Histograms of availability and peak |rate| over the run's ok logs (PNG)."""
-    from rtrate.analysis.plotting import require_matplotlib
+    from rtrate.analysis.plotting import require_matplotlib, save_figure
 
     plt = require_matplotlib()
     rows = [r for r in read_table(run_dir) if r["status"] == "ok" and r.get("duplicate_of") is None]
@@ -165,10 +165,4 @@ def plot_fleet(run_dir: Path, output: Path) -> None:
     ax_p.set_xlabel("peak |RATE_DpDt|, kPa/s")
     ax_p.set_ylabel("logs")
     fig.suptitle(f"{run_dir.name}: {len(rows)} logs")
-    fig.tight_layout()
-    try:
-        fig.savefig(output, dpi=110)
-    except OSError as err:
-        raise RtrateError(f"{output}: cannot write the plot: {err.strerror or err}") from err
-    finally:
-        plt.close(fig)
+    save_figure(plt, fig, output)
