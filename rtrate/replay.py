@@ -7,7 +7,9 @@ import math
 import os
 import sys
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from operator import itemgetter
 from pathlib import Path
 from typing import TextIO
 
@@ -18,6 +20,7 @@ from rtrate.logs.files import (
     MAX_LINE_BYTES,
     TIMESTAMP_LIMIT_S,
     BadLine,
+    Batch,
     CandumpWriter,
     DropCount,
     LogReader,
@@ -101,12 +104,57 @@ class _ClockResets:
         self.first = ""
         self._reader = reader
 
-    def note(self, t_s: float, last_s: float) -> None:
+    def note(self, t_s: float, last_s: float, frame: CanFrame, batch: Batch) -> None:
         if last_s == _BEFORE_ANY:  # the first frame starts the clock
             return
         self.count += 1
         if not self.first:
-            self.first = (f"at {self._reader.where()}: {t_s:.6f} s after {last_s:.6f} s")
+            where = self._reader.where(batch.line_of(frame))
+            self.first = f"at {where}: {t_s:.6f} s after {last_s:.6f} s"
+
+
+class _Outputs:
+    """The frames replay sends, in order: to the output log a list at a time (:meth:`flush`,
+    after each batch of input), to the CSV (a row per BRAKE_RATE frame) as they come, since
+    a row reads the pipeline's state of that moment."""
+
+    __slots__ = ("_csv", "_pending", "_pipeline", "_rate_id", "_summary", "_writer", "add")
+
+    def __init__(self, writer: CandumpWriter | None, csv: TextIO | None, pipeline: Pipeline,
+                 summary: ReplaySummary) -> None:
+        self._writer, self._csv, self._pipeline, self._summary = writer, csv, pipeline, summary
+        self._rate_id = pipeline.rate_frame_id
+        self._pending: list[CanFrame] = []
+        # add(frames): without a CSV only a list extend (the per-frame cost of the outputs)
+        self.add: Callable[[list[CanFrame]], None] = (
+            self._pending.extend if csv is None else self._add_with_rows)
+
+    def _add_with_rows(self, frames: list[CanFrame]) -> None:
+        self._pending += frames
+        csv, rate_id, row = self._csv, self._rate_id, self._pipeline.csv_row
+        assert csv is not None
+        for frame in frames:
+            if frame.arbitration_id == rate_id:
+                csv.write(row(frame))
+
+    def flush(self) -> None:
+        """Write what was added since the last flush to the output log, and count the DIAG frames."""
+        pending = self._pending
+        if not pending:
+            return
+        rate_frames = list(map(_ARBITRATION_ID, pending)).count(self._rate_id)
+        self._summary.diag_frames += len(pending) - rate_frames
+        if self._writer:
+            self._writer.write_all(pending)
+        pending.clear()
+
+    def idle(self, frames: list[CanFrame]) -> None:
+        """What a silence owes, written at once: an hour's keep-alives never sit in memory."""
+        self.add(frames)
+        self.flush()
+
+
+_ARBITRATION_ID = itemgetter(1)
 
 
 def check_start(start_s: float | None) -> None:
@@ -201,7 +249,7 @@ def replay(
                                  max_line_bytes=max_line_bytes)
     summary = ReplaySummary(str(input_path), pipeline.estimator.name, chosen, why)
     reader = LogReader(input_path, id_filter=sensor_ids, channel=chosen,
-                       max_line_bytes=max_line_bytes)
+                       max_line_bytes=max_line_bytes, stop_at_bad=strict)
     jump_s, skew_s = config.timing.timestamp_jump_s, config.timing.max_skew_s
     resets = _ClockResets(reader)
     # outputs go to temporary names beside their final ones, renamed once complete: a run
@@ -217,42 +265,48 @@ def replay(
             csv.write(CSV_HEADER)
         with reader:
             meter = _Progress(progress, reader.total_bytes) if progress else None
+            outputs = _Outputs(writer, csv, pipeline, summary)
             # through a silence longer than timing.timestamp_jump_s the daemon's idle ticks keep
             # sending: process() hands those frames here a second at a time (Pipeline.idle_sink)
-            pipeline.idle_sink = lambda idle: _write(idle, writer, csv, pipeline, summary)
+            pipeline.idle_sink = outputs.idle
             last = _BEFORE_ANY
             if start_s is not None:
-                _write(pipeline.start(start_s), writer, csv, pipeline, summary)
+                outputs.add(pipeline.start(start_s))
                 last = start_s
-            process = pipeline.process
+            process, add = pipeline.process, outputs.add
             try:
-                for n, item in enumerate(reader):
-                    if item.__class__ is CanFrame:
-                        t = item[0]
-                        if t >= last:  # the clock's restart rule (rtrate.pipeline.clock)
-                            if t - last > jump_s:
-                                resets.note(t, last)
-                            last = t
-                        elif t < last - skew_s:
-                            resets.note(t, last)
-                            last = t
-                        out = process(item)
-                        if out:
-                            _write(out, writer, csv, pipeline, summary)
-                        if meter and n % 4096 == 0:
-                            meter.update(reader.bytes_read)
-                    elif isinstance(item, BadLine):
-                        summary.bad_lines += 1
-                        report = f"{item.where()}: {item.reason}: {item.text!r}"
-                        if len(summary.bad_line_reports) < _MAX_REPORTED_BAD_LINES:
-                            summary.bad_line_reports.append(report)
-                        if strict:
-                            summary.stopped, summary.strict_stop = report, True
-                            break
-                    elif isinstance(item, DropCount):
-                        summary.dropped_by_kernel += item.count
+                for batch in reader.batches():
+                    for item in batch.items:
+                        if item.__class__ is CanFrame:
+                            t = item[0]
+                            if t >= last:  # the clock's restart rule (rtrate.pipeline.clock)
+                                if t - last > jump_s:
+                                    resets.note(t, last, item, batch)
+                                last = t
+                            elif t < last - skew_s:
+                                resets.note(t, last, item, batch)
+                                last = t
+                            out = process(item)
+                            if out:
+                                add(out)
+                        elif isinstance(item, BadLine):
+                            summary.bad_lines += 1
+                            report = f"{item.where()}: {item.reason}: {item.text!r}"
+                            if len(summary.bad_line_reports) < _MAX_REPORTED_BAD_LINES:
+                                summary.bad_line_reports.append(report)
+                            if strict:
+                                summary.stopped, summary.strict_stop = report, True
+                                break
+                        elif isinstance(item, DropCount):
+                            summary.dropped_by_kernel += item.count
+                    outputs.flush()
+                    if meter:
+                        meter.update(reader.bytes_read)
+                    if summary.strict_stop:
+                        break
             except LogFormatError as err:
                 summary.stopped = str(err)
+            outputs.flush()
             if meter:
                 meter.finish()
             stats = reader.stats
@@ -289,21 +343,6 @@ def replay(
         s.name: pipeline.outputs_by_status[s] for s in RateStatus if pipeline.outputs_by_status[s]
     }
     return summary
-
-
-def _write(
-    out: list[CanFrame], writer: CandumpWriter | None, csv: TextIO | None,
-    pipeline: Pipeline, summary: ReplaySummary,
-) -> None:
-    rate_id = pipeline.rate_frame_id
-    for frame in out:
-        if writer:
-            writer.write(frame)
-        if frame.arbitration_id == rate_id:
-            if csv:
-                csv.write(pipeline.csv_row(frame))
-        else:
-            summary.diag_frames += 1
 
 
 class _Progress:

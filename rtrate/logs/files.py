@@ -1,11 +1,14 @@
 """Reading and writing CAN logs: candump text (own parser) and python-can's formats.
 
-    LogReader(path)      iterable of CanFrame, BadLine and DropCount, with LogStats
+    LogReader(path)      iterable of CanFrame, BadLine and DropCount, with LogStats;
+                         batches(): the same in lists, each item with its line number
     iter_log(path)       the same as a generator
     CandumpWriter(path)  listener-style writer of candump -L lines, stop() to close
 
 A ``.log``/``.candump`` file (or no suffix) is candump text, parsed by rtrate.logs.candump,
-where the line forms and the frame conventions are described. Other suffixes (.asc, .blf,
+where the line forms and the frame conventions are described, a block of lines at a time
+(rtrate.logs.blocks: numpy for the well-formed lines, the careful parser for the others).
+Other suffixes (.asc, .blf,
 .csv, .trc, .mf4, .db, each optionally .gz) go to python-can's reader for that suffix
 (rtrate.logs.pycan), whose messages are converted to CanFrame by the same conventions.
 ``channel`` keeps one interface's frames (error frames included; the others are counted),
@@ -25,15 +28,16 @@ from __future__ import annotations
 import gzip
 import os
 import zlib
-from collections.abc import Generator, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Self, TextIO
+from typing import Any, NamedTuple, Self, TextIO
 
 from can.io.generic import MessageReader
 
 from rtrate.errors import LogFormatError, RtrateError
 from rtrate.logs import pycan
+from rtrate.logs.blocks import format_block, parse_block
 from rtrate.logs.candump import (
     CAN_EFF_MASK,
     CAN_ERR_FLAG,
@@ -43,25 +47,37 @@ from rtrate.logs.candump import (
     BadLine,
     DropCount,
     LogItem,
-    Marker,
-    bad_line,
     format_candump_line,
     frame_problem,
     parse_candump_line,
-    parse_line,
 )
 from rtrate.values import CanFrame
 
 __all__ = [
     "CANDUMP_SUFFIXES", "CAN_EFF_MASK", "CAN_ERR_FLAG", "CAN_SFF_MASK", "FD_LENGTHS",
-    "MAX_LINE_BYTES", "TIMESTAMP_LIMIT_S", "BadLine", "CandumpWriter", "DropCount", "LogItem",
-    "LogReader", "LogStats", "format_candump_line", "frame_problem", "iter_log",
+    "MAX_LINE_BYTES", "TIMESTAMP_LIMIT_S", "BadLine", "Batch", "CandumpWriter", "DropCount",
+    "LogItem", "LogReader", "LogStats", "format_candump_line", "frame_problem", "iter_log",
     "parse_candump_line",
 ]
 
 CANDUMP_SUFFIXES = frozenset(("", ".log", ".candump"))
 MAX_LINE_BYTES = 64 * 1024  # a candump -L line of CAN XL's 2048 bytes is 4.2 kB
 _BOM = b"\xef\xbb\xbf"
+_BATCH_RECORDS = 1024  # python-can messages per batch
+
+
+class Batch(NamedTuple):
+    """Items of a log in file order, and the line (or record) number of each."""
+
+    items: list[LogItem]
+    lines: list[int]
+
+    def line_of(self, item: LogItem) -> int:
+        """The number of ``item`` (this very object) in this batch; ValueError if absent."""
+        for index, other in enumerate(self.items):
+            if other is item:
+                return self.lines[index]
+        raise ValueError("the item is not in this batch")
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,9 +110,12 @@ class LogReader:
     """
 
     def __init__(self, path: Path | str, *, id_filter: frozenset[int] | None = None,
-                 channel: str | None = None, max_line_bytes: int = MAX_LINE_BYTES) -> None:
+                 channel: str | None = None, max_line_bytes: int = MAX_LINE_BYTES,
+                 stop_at_bad: bool = False) -> None:
         self.path, self.source, self.id_filter = Path(path), str(path), id_filter
         self.channel = channel
+        # batches(): end with the first BadLine, its batch and the stats complete up to it
+        self.stop_at_bad = stop_at_bad
         self.max_line_bytes = max(int(max_line_bytes), 16)
         suffix = self.path.suffix.lower()
         compressed = suffix == ".gz"
@@ -136,9 +155,10 @@ class LogReader:
         """The number of the current line (or record, see ``unit``)."""
         return self._position()
 
-    def where(self) -> str:
-        """The current position as a message prefix: ``file:12`` or ``file: record 12``."""
-        n = self.position
+    def where(self, number: int | None = None) -> str:
+        """A position as a message prefix, ``file:12`` or ``file: record 12``: line (record)
+        ``number``, by default the current one."""
+        n = self.position if number is None else number
         return f"{self.source}:{n}" if self.unit == "line" else f"{self.source}: record {n}"
 
     @property
@@ -150,77 +170,109 @@ class LogReader:
 
     def __iter__(self) -> Iterator[LogItem]:
         """Yield frames, bad lines and drop counts in file order, then close."""
-        if self._started:
-            raise ValueError(f"{self.source}: a LogReader can be iterated only once")
-        self._started = True
+        self._start()
         try:
             if self._reader_cls is None:
-                yield from self._iter_candump()
+                for items, lines in self._candump_batches():
+                    for self._lines, item in zip(lines, items):
+                        yield item
             else:
                 yield from self._iter_python_can(self._reader_cls)
         finally:
             self.close()
 
-    def _iter_candump(self) -> Iterator[LogItem]:
-        """The candump loop: read in blocks of the line cap, split, parse, count."""
-        source, id_filter, channel, line_number = self.source, self.id_filter, self.channel, 0
-        skipped, other = Marker.SKIPPED, Marker.OTHER_CHANNEL
+    def batches(self) -> Iterator[Batch]:
+        """What iterating yields, in lists (a block of candump lines, or up to 1024 python-can
+        records each), then close. ``position`` is then the end of the last batch; each item's
+        own number is in its batch. With ``stop_at_bad`` the first BadLine ends the last one."""
+        self._start()
         try:
-            for lines in self._blocks():
-                for raw in lines:
-                    line_number += 1
-                    self._lines = line_number
-                    try:
-                        item = parse_line(raw.decode("utf-8"), line_number, source, id_filter,
-                                          channel)
-                    except UnicodeDecodeError:
-                        item = bad_line(source, line_number, raw.decode("utf-8", "replace"),
-                                        "line is not UTF-8 text (is this a binary file?)")
-                    if item.__class__ is CanFrame:
-                        self._frames += 1
-                    elif item is skipped:
-                        self._skipped += 1
-                        continue
-                    elif item is other:
-                        self._other += 1
-                        continue
-                    elif item is Marker.IGNORED:
-                        self._ignored += 1
-                        continue
-                    elif isinstance(item, BadLine):
-                        self._bad += 1
-                    elif isinstance(item, DropCount):
-                        if channel is not None and item.interface not in (channel, "any"):
-                            continue  # the kernel drops of another interface's socket
-                        self._drops += item.count
-                    yield item  # type: ignore[misc]  # the markers went on above
+            if self._reader_cls is None:
+                yield from self._candump_batches()
+            else:
+                yield from self._python_can_batches(self._reader_cls)
+        finally:
+            self.close()
+
+    def _start(self) -> None:
+        if self._started:
+            raise ValueError(f"{self.source}: a LogReader can be iterated only once")
+        self._started = True
+
+    def _candump_batches(self) -> Iterator[Batch]:
+        """The candump loop: read in blocks of the line cap, parse each block, count."""
+        source, id_filter, channel, line_number = self.source, self.id_filter, self.channel, 0
+        try:
+            for body in self._blocks():
+                block = parse_block(body, line_number + 1, source, id_filter, channel,
+                                    self.stop_at_bad)
+                line_number += block.lines_read
+                self._lines = line_number
+                self._frames += block.frames
+                self._skipped += block.skipped
+                self._other += block.other
+                self._ignored += block.ignored
+                self._bad += block.bad
+                self._drops += block.drops
+                if block.items:
+                    yield Batch(block.items, block.lines)
+                if block.stopped:
+                    return
         except (OSError, EOFError, zlib.error) as err:  # e.g. a truncated or not-gzip .gz
             raise LogFormatError(source, line_number + 1, f"cannot read: {err}") from err
         except pycan.LineTooLong as err:
             raise LogFormatError(source, line_number + 1, str(err)) from None
+        finally:
+            self._lines = line_number  # iterating set it to each item's line
 
-    def _blocks(self) -> Iterator[list[bytes]]:
-        """The file's lines, without their '\\n', in lists of one block of ``max_line_bytes``
-        each; LineTooLong for a line longer than that (memory: about two blocks)."""
+    def _blocks(self) -> Iterator[bytes]:
+        """The file's whole lines in blocks of about ``max_line_bytes``, each line ending in
+        '\\n' (a last line without one gets it); LineTooLong for a line longer than the cap
+        (memory: about two blocks)."""
         cap, read, tail = self.max_line_bytes, self._stream.read, b""
-        first = True
+        first, lines = True, 0  # lines: in the blocks handed out so far
         while True:
             block = read(cap)
             if not block:
                 if tail:
-                    yield [tail]
+                    yield tail + b"\n"
                 return
             if first:
                 block, first = block.removeprefix(_BOM), False
-            lines = (tail + block).split(b"\n") if tail else block.split(b"\n")
-            if tail and len(lines) > 1 and len(lines[0]) > cap:
-                raise pycan.LineTooLong(f"line {self._lines + 1} is longer than {cap} bytes "
+            chunk = tail + block if tail else block
+            last = chunk.rfind(b"\n")
+            if tail and last >= 0 and chunk.find(b"\n") > cap:
+                raise pycan.LineTooLong(f"line {lines + 1} is longer than {cap} bytes "
                                         "(is this a CAN log?)")
-            tail = lines.pop()
+            tail = chunk[last + 1:]
+            whole = chunk[:last + 1]
+            count = whole.count(b"\n")
             if len(tail) > cap:
-                raise pycan.LineTooLong(f"line {self._lines + len(lines) + 1} is longer than "
+                raise pycan.LineTooLong(f"line {lines + count + 1} is longer than "
                                         f"{cap} bytes (is this a CAN log?)")
-            yield lines
+            if whole:
+                lines += count
+                yield whole
+
+    def _python_can_batches(self, reader_cls: type[Any]) -> Iterator[Batch]:
+        """:meth:`_iter_python_can` in lists; the items read before a failure come first."""
+        items: list[LogItem] = []
+        lines: list[int] = []
+        try:
+            for item in self._iter_python_can(reader_cls):
+                items.append(item)
+                lines.append(self.position)
+                if len(items) == _BATCH_RECORDS or (self.stop_at_bad and isinstance(item, BadLine)):
+                    yield Batch(items, lines)
+                    if self.stop_at_bad and isinstance(item, BadLine):
+                        return
+                    items, lines = [], []
+        except LogFormatError:
+            if items:
+                yield Batch(items, lines)
+            raise
+        if items:
+            yield Batch(items, lines)
 
     def _iter_python_can(self, reader_cls: type[Any]) -> Iterator[LogItem]:
         """Convert python-can's messages; LogFormatError when the reader fails or the file
@@ -356,6 +408,23 @@ class CandumpWriter:
         except OSError as err:
             raise RtrateError(f"cannot write a candump line: {err}") from err
         self.frames_written += 1
+
+    def write_all(self, frames: Iterable[CanFrame]) -> None:
+        """Append the frames in order, as write() one after the other would (a ValueError
+        after the valid frames before the first invalid one)."""
+        if self._stopped:
+            raise ValueError("CandumpWriter.write_all() after stop()")
+        frames = frames if isinstance(frames, list) else list(frames)
+        text = format_block(frames)  # one shape of frame (replay's outputs): at once
+        if text is None:
+            for frame in frames:
+                self.write(frame)
+            return
+        try:
+            self._fh.write(text)
+        except OSError as err:
+            raise RtrateError(f"cannot write a candump line: {err}") from err
+        self.frames_written += len(frames)
 
     def stop(self) -> None:
         """Flush, and close the file if this writer opened it (idempotent)."""
