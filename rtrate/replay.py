@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import os
 import sys
@@ -421,6 +422,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_replay(args: argparse.Namespace) -> int:
     """``rtrate replay``: run the pipeline over a recorded log, print the summary; exit 1 if
     the input could not be read to its end (4 with ``--strict``, also for a malformed line)."""
+    # A block's frames (some 1,300 tuples) alive at once would start a collection of the
+    # young generation per block, a twentieth of replay's time; replay's frames, short-lived
+    # tuples of numbers and bytes, make no reference cycles. This process only replays.
+    gc.set_threshold(max(gc.get_threshold()[0], 100_000))
     summary = replay(
         Path(args.input), config_from_args(args),
         output=Path(args.output) if args.output else None,

@@ -18,6 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rtrate.errors import LogFormatError
 from rtrate.logs.blocks import _SHAPE, format_block
 from rtrate.logs.candump import Marker, _Bad, _parse_full, bad_line
 from rtrate.logs.files import (
@@ -321,3 +322,15 @@ def test_stop_at_bad_ends_with_the_first_bad_line(tmp_path: Path, bad_at: int) -
         expected = careful(data, frozenset({PI, PD}), channel, True)
         assert read_blocks(data, frozenset({PI, PD}), channel, True, 65536) == expected
         assert expected[0][-1][0] == bad_at + 1 and expected[1].lines == bad_at + 1
+
+
+@pytest.mark.parametrize("at", [0, 1, 150, 299])
+def test_a_line_over_the_cap_stops_reading_there(tmp_path: Path, at: int) -> None:
+    lines = [f"(1700000000.{i:06d}) can0 0CFF5080#CB13000000000098" for i in range(300)]
+    lines.insert(at, "x" * 5000)
+    path = tmp_path / "a.log"
+    path.write_text("\n".join(lines) + "\n")
+    items: list[object] = []
+    with pytest.raises(LogFormatError, match=f"a.log:{at + 1}: line {at + 1} is longer than 4096"):
+        items.extend(LogReader(path, max_line_bytes=4096))
+    assert len(items) <= at and all(isinstance(i, CanFrame) for i in items)

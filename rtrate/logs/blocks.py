@@ -32,9 +32,12 @@ other list, and the writer then formats frame by frame.
 from __future__ import annotations
 
 import re
+from binascii import Error as BinasciiError
+from binascii import hexlify, unhexlify
 from bisect import bisect_left
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from itertools import repeat
 from operator import itemgetter
 
@@ -64,6 +67,9 @@ _CAREFUL, _KEPT, _OTHER_CHANNEL, _SKIPPED = -1, 0, 1, 2
 _OPEN, _CLOSE, _DOT, _HASH = 0x28, 0x29, 0x2E, 0x23
 _new = tuple.__new__
 _FALSE = repeat(False)
+_NIBBLE = np.full(256, 255, np.uint8)  # a hex digit's value; 255 for any other byte
+_NIBBLE[np.frombuffer(b"0123456789ABCDEF", np.uint8)] = np.arange(16)
+_NIBBLE[np.frombuffer(b"abcdef", np.uint8)] = np.arange(10, 16)
 
 
 @dataclass(slots=True)
@@ -87,13 +93,14 @@ class Block:
 class _Layout:
     """The columns of one well-formed line (see the module docstring)."""
 
-    template: np.ndarray  # the line's bytes
-    variable: np.ndarray  # columns that need not equal the template: the digits
+    fixed: np.ndarray  # the columns that must equal the line's own bytes ...
+    fixed_bytes: np.ndarray  # ... which these are
     digits: np.ndarray  # W then F
     micro_weights: np.ndarray  # µs = digits @ micro_weights
-    hex_digits: np.ndarray  # the id, then the data
-    id_digits: int
+    id_digits: np.ndarray
+    id_weights: np.ndarray
     lead_max: int  # the id's first digit at most this (ASCII)
+    data_digits: np.ndarray
     size: int  # data bytes
     extended: bool
     channel: str
@@ -104,19 +111,33 @@ def _layout(line: bytes) -> _Layout | None:
     match = _SHAPE.fullmatch(line)
     if match is None:
         return None
-    (w_at, w_end), (f_at, f_end) = match.span(1), match.span(2)
-    (id_at, id_end), (data_at, data_end) = match.span(4), match.span(5)
+    # the same line with '0' for every digit: the key of its layout
+    spans = [match.span(group) for group in (1, 2, 4, 5)]
+    key: list[bytes] = []
+    at = 0
+    for start, end in spans:
+        key += (line[at:start], b"0" * (end - start))
+        at = end
+    key.append(line[at:])
+    return _layout_of(b"".join(key), tuple(spans), match.group(3).decode("ascii"))
+
+
+@lru_cache(maxsize=64)
+def _layout_of(key: bytes, spans: tuple[tuple[int, int], ...], channel: str) -> _Layout:
+    (w_at, w_end), (f_at, f_end), (id_at, id_end), (data_at, data_end) = spans
     digits = np.r_[w_at:w_end, f_at:f_end]
-    hex_digits = np.r_[id_at:id_end, data_at:data_end]
-    variable = np.zeros(len(line), np.bool_)
-    variable[digits] = variable[hex_digits] = True
-    w_len = w_end - w_at
-    micro_weights = np.concatenate((10 ** np.arange(5 + w_len, 5, -1, dtype=np.int64),
-                                    10 ** np.arange(5, -1, -1, dtype=np.int64)))
-    extended = id_end - id_at == 8
-    return _Layout(np.frombuffer(line, np.uint8), variable, digits, micro_weights, hex_digits,
-                   id_end - id_at, ord("1") if extended else ord("7"), (data_end - data_at) // 2,
-                   extended, match.group(3).decode("ascii"))
+    variable = np.zeros(len(key), np.bool_)
+    variable[digits] = variable[id_at:id_end] = variable[data_at:data_end] = True
+    fixed = np.flatnonzero(~variable)
+    w_len, id_len = w_end - w_at, id_end - id_at
+    # float64 products and sums of integers below 2⁵³: exact (and quicker than int64)
+    micro_weights = np.concatenate((10.0 ** np.arange(5 + w_len, 5, -1),
+                                    10.0 ** np.arange(5, -1, -1)))
+    extended = id_len == 8
+    return _Layout(fixed, np.frombuffer(key, np.uint8)[fixed], digits, micro_weights,
+                   np.arange(id_at, id_end), 16.0 ** np.arange(id_len - 1, -1, -1),
+                   ord("1") if extended else ord("7"), np.arange(data_at, data_end),
+                   (data_end - data_at) // 2, extended, channel)
 
 
 def parse_block(body: bytes, first_line: int, source: str, id_filter: frozenset[int] | None,
@@ -126,7 +147,7 @@ def parse_block(body: bytes, first_line: int, source: str, id_filter: frozenset[
     with ``stop_at_bad`` only those up to the first BadLine, and the counts up to it."""
     block = Block()
     a = np.frombuffer(body, np.uint8)
-    ends = np.flatnonzero(a == 0x0A)
+    ends = _line_ends(body, a)
     n = ends.size
     block.lines_read = n
     if n == 0:
@@ -135,7 +156,7 @@ def parse_block(body: bytes, first_line: int, source: str, id_filter: frozenset[
     starts[0] = 0
     starts[1:] = ends[:-1] + 1
     wanted = (None if id_filter is None
-              else np.array([i for i in id_filter if 0 <= i <= CAN_EFF_MASK], np.int64))
+              else frozenset(i for i in id_filter if 0 <= i <= CAN_EFF_MASK))
     # per line: _CAREFUL, or what the well-formed line is (_KEPT, _OTHER_CHANNEL, _SKIPPED)
     kind = np.full(n, _CAREFUL, np.int8)
     found: list[tuple[np.ndarray, list[CanFrame]]] = []  # (line indices, their frames)
@@ -149,16 +170,15 @@ def parse_block(body: bytes, first_line: int, source: str, id_filter: frozenset[
             if layout is None:
                 left[first] = False  # for the careful parser
                 continue
-            match, micros, values = _check(rows, layout)
+            match, micros, ids, data = _check(rows, layout)
             match &= left
             left &= ~match
-            values = values[match]
-            kinds = _kinds(layout, values, channel, wanted)
-            kind[index[match]] = kinds
-            kept = kinds == _KEPT
-            if kept.any():
-                found.append((index[match][kept],
-                              _frames(layout, micros[match][kept], values[kept])))
+            chosen = np.flatnonzero(match)
+            kinds = _kinds(layout, ids[chosen], channel, wanted)
+            kind[index[chosen]] = kinds
+            kept = chosen[kinds == _KEPT]
+            if kept.size:
+                found.append((index[kept], _frames(layout, micros[kept], ids[kept], data[kept])))
     # the other lines one by one (they count in the block as they go)
     slow: list[tuple[int, LogItem]] = []
     rest = np.flatnonzero(kind == _CAREFUL)
@@ -196,6 +216,16 @@ def parse_block(body: bytes, first_line: int, source: str, id_filter: frozenset[
     return block
 
 
+def _line_ends(body: bytes, a: np.ndarray) -> np.ndarray:
+    """The positions of the block's newlines (quickly when its lines are of one length)."""
+    width = body.find(b"\n") + 1
+    if width and len(body) % width == 0:
+        ends = np.arange(width - 1, len(body), width)
+        if (a[ends] == 0x0A).all() and np.count_nonzero(a == 0x0A) == ends.size:
+            return ends
+    return np.flatnonzero(a == 0x0A)
+
+
 def _groups(a: np.ndarray, starts: np.ndarray, ends: np.ndarray
             ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """(line indices, their bytes as rows) per line length of at least ``_MIN_GROUP`` lines."""
@@ -211,54 +241,53 @@ def _groups(a: np.ndarray, starts: np.ndarray, ends: np.ndarray
             yield index, a[starts[index][:, None] + np.arange(size)]
 
 
-def _check(rows: np.ndarray, layout: _Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Which rows have ``layout`` (as numbers: their µs and hex digit values)."""
-    match = ((rows == layout.template) | layout.variable).all(axis=1)
-    digits = rows[:, layout.digits] - 0x30
-    match &= (digits < 10).all(axis=1)
-    micros = digits.astype(np.int64) @ layout.micro_weights
+def _check(rows: np.ndarray, layout: _Layout
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Which rows have ``layout``; their µs, ids and data bytes (any value in the others)."""
+    match = (rows[:, layout.fixed] == layout.fixed_bytes).all(axis=1)
+    digits = rows[:, layout.digits] - 0x30  # uint8: a byte below '0' wraps above 9
+    match &= digits.max(axis=1) < 10
+    # (einsum, not @: a matrix product could wake BLAS's threads)
+    micros = np.einsum("ij,j->i", digits, layout.micro_weights)  # < 10¹⁶ where digits
     match &= micros < _LIMIT_US
-    hex_text = rows[:, layout.hex_digits]
-    number = hex_text - 0x30
-    letter = (hex_text | 0x20) - 0x61  # a-f and A-F: 0-5
-    is_number = number < 10
-    match &= (is_number | (letter < 6)).all(axis=1)
-    match &= rows[:, layout.hex_digits[0]] <= layout.lead_max
-    values = np.where(is_number, number, letter + 10)
-    return match, micros, values
+    nibbles = _NIBBLE[rows[:, layout.id_digits]]
+    match &= (nibbles.max(axis=1) < 16) & (rows[:, layout.id_digits[0]] <= layout.lead_max)
+    ids = np.einsum("ij,j->i", nibbles, layout.id_weights).astype(np.int64)
+    text = rows[:, layout.data_digits]
+    try:  # hex digits only (either case): at once
+        data = np.frombuffer(unhexlify(text.tobytes()), np.uint8).reshape(len(rows), layout.size)
+    except BinasciiError:  # somewhere not: which rows
+        nibbles = _NIBBLE[text]
+        match &= nibbles.max(axis=1, initial=0) < 16
+        data = (nibbles[:, 0::2] << 4) | nibbles[:, 1::2]
+    return match, micros, ids, data
 
 
-def _kinds(layout: _Layout, values: np.ndarray, channel: str | None,
-           wanted: np.ndarray | None) -> np.ndarray:
-    """_KEPT, _OTHER_CHANNEL or _SKIPPED for each line of ``layout`` (hex digit ``values``)."""
+def _kinds(layout: _Layout, ids: np.ndarray, channel: str | None,
+           wanted: frozenset[int] | None) -> np.ndarray:
+    """_KEPT, _OTHER_CHANNEL or _SKIPPED for each line of ``layout`` with these ``ids``."""
     if channel is not None and layout.channel != channel:
-        return np.full(len(values), _OTHER_CHANNEL, np.int8)
+        return np.full(ids.size, _OTHER_CHANNEL, np.int8)
     if wanted is None:
-        return np.full(len(values), _KEPT, np.int8)
-    return np.where(np.isin(_ids(layout, values), wanted), _KEPT, _SKIPPED).astype(np.int8)
-
-
-def _ids(layout: _Layout, values: np.ndarray) -> np.ndarray:
-    digits = layout.id_digits
-    return values[:, :digits].astype(np.int64) @ (16 ** np.arange(digits - 1, -1, -1,
-                                                                 dtype=np.int64))
-
-
-def _frames(layout: _Layout, micros: np.ndarray, values: np.ndarray) -> list[CanFrame]:
-    """The CanFrames of kept lines of ``layout``."""
-    n = micros.size
-    stamps = (micros / 1e6).tolist()
-    ids = _ids(layout, values).tolist()
-    size = layout.size
-    if size:
-        nibbles = values[:, layout.id_digits:].astype(np.uint8)
-        payload = (nibbles[:, 0::2] << 4) | nibbles[:, 1::2]
-        data = np.ascontiguousarray(payload).view(f"V{size}").ravel().tolist()
+        return np.full(ids.size, _KEPT, np.int8)
+    if len(wanted) > 16:
+        keep = np.isin(ids, np.array(sorted(wanted), np.int64))
     else:
-        data = [b""] * n
+        keep = np.zeros(ids.size, np.bool_)
+        for ident in wanted:
+            keep |= ids == ident
+    return np.where(keep, _KEPT, _SKIPPED).astype(np.int8)
+
+
+def _frames(layout: _Layout, micros: np.ndarray, ids: np.ndarray,
+            data: np.ndarray) -> list[CanFrame]:
+    """The CanFrames of kept lines of ``layout``."""
+    size = layout.size
+    payloads = (np.ascontiguousarray(data).view(f"V{size}").ravel().tolist() if size
+                else [b""] * micros.size)
     return list(map(_new, repeat(CanFrame), zip(
-        stamps, ids, data, repeat(layout.extended), repeat(layout.channel),
-        _FALSE, _FALSE, _FALSE)))
+        (micros / 1e6).tolist(), ids.tolist(), payloads, repeat(layout.extended),
+        repeat(layout.channel), _FALSE, _FALSE, _FALSE)))
 
 
 def _merge(found: list[tuple[np.ndarray, list[CanFrame]]]) -> tuple[np.ndarray, list[CanFrame]]:
@@ -303,11 +332,8 @@ def careful_line(raw: bytes, line_number: int, source: str, id_filter: frozenset
 
 # --- the writer's side ----------------------------------------------------------------------
 
-_HEX_UPPER = np.frombuffer(b"0123456789ABCDEF", np.uint8)
-_TEN_DIGITS = 10 ** np.arange(9, -1, -1, dtype=np.int64)
-_SIX_DIGITS = 10 ** np.arange(5, -1, -1, dtype=np.int64)
-_ID8_SHIFTS = np.arange(28, -1, -4, dtype=np.int64)
-_ID3_SHIFTS = np.arange(8, -1, -4, dtype=np.int64)
+# "0000" to "9999" as 4 ASCII bytes each: the digits of µs 4 at a time
+_FOUR_DIGITS = np.frombuffer(b"".join(b"%04d" % k for k in range(10_000)), np.uint32)
 
 
 def format_block(frames: Sequence[CanFrame]) -> str | None:
@@ -322,20 +348,19 @@ def format_block(frames: Sequence[CanFrame]) -> str | None:
         return None
     n = len(frames)
     channel, wide = chans[0], extended[0]
-    # only the types a CanFrame holds: np.array would take a str for a float
-    if (set(map(type, stamps)) != {float} or set(map(type, ids)) != {int}
-            or set(map(type, data)) != {bytes} or not isinstance(channel, str)):
-        return None
-    size = len(data[0])
     if (any(error) or any(remote) or any(fd) or chans.count(channel) != n
-            or extended.count(wide) != n or channel.split() != [channel] or size > 8
-            or set(map(len, data)) != {size}):
+            or extended.count(wide) != n or not isinstance(channel, str)
+            or channel.split() != [channel]):
         return None
-    blob = b"".join(data)
-    t = np.array(stamps, np.float64)
     try:
-        ident = np.array(ids, np.int64)
-    except OverflowError:
+        blob = b"".join(data)
+        size = len(data[0])
+    except TypeError:
+        return None
+    # numbers only (ints format as floats do): a str or an object would not make these types
+    t, ident = np.array(stamps), np.array(ids)
+    if (t.dtype != np.float64 or ident.dtype != np.int64 or size > 8
+            or set(map(len, data)) != {size}):
         return None
     us = np.rint(t * 1e6)
     # t is the double nearest µs/10⁶ and below 2³³ s: '%.6f' gives exactly µs's digits
@@ -345,24 +370,27 @@ def format_block(frames: Sequence[CanFrame]) -> str | None:
         return None
     micros = us.astype(np.int64)
     chan = channel.encode("utf-8")
-    id_digits = 8 if wide else 3
     # (WWWWWWWWWW.FFFFFF) <chan> <id>#<data>\n
     id_at = 21 + len(chan)
-    hash_at = id_at + id_digits
+    hash_at = id_at + (8 if wide else 3)
     width = hash_at + 1 + 2 * size + 1
     out = np.empty((n, width), np.uint8)
     out[:, 0] = _OPEN
-    out[:, 1:11] = (micros[:, None] // 1_000_000 // _TEN_DIGITS) % 10 + 0x30
+    quads = np.empty((n, 4), np.uint32)  # the 16 digits of µs
+    high, low = np.divmod(micros, 100_000_000)
+    quads[:, 0], quads[:, 1] = _FOUR_DIGITS[high // 10_000], _FOUR_DIGITS[high % 10_000]
+    quads[:, 2], quads[:, 3] = _FOUR_DIGITS[low // 10_000], _FOUR_DIGITS[low % 10_000]
+    digits = quads.view(np.uint8)
+    out[:, 1:11] = digits[:, :10]
     out[:, 11] = _DOT
-    out[:, 12:18] = (micros[:, None] % 1_000_000 // _SIX_DIGITS) % 10 + 0x30
-    out[:, 18] = _CLOSE
-    out[:, 19] = 0x20
+    out[:, 12:18] = digits[:, 10:]
+    out[:, 18:20] = (_CLOSE, 0x20)
     out[:, 20:id_at - 1] = np.frombuffer(chan, np.uint8)
     out[:, id_at - 1] = 0x20
-    out[:, id_at:hash_at] = _HEX_UPPER[(ident[:, None] >> (_ID8_SHIFTS if wide else _ID3_SHIFTS)) & 15]
+    id_hex = hexlify(ident.astype(">u4" if wide else ">u2").tobytes()).upper()
+    out[:, id_at:hash_at] = np.frombuffer(id_hex, np.uint8).reshape(n, -1)[:, -(hash_at - id_at):]
     out[:, hash_at] = _HASH
-    payload = np.frombuffer(blob, np.uint8).reshape(n, size)
-    out[:, hash_at + 1:width - 1:2] = _HEX_UPPER[payload >> 4]
-    out[:, hash_at + 2:width - 1:2] = _HEX_UPPER[payload & 15]
+    out[:, hash_at + 1:width - 1] = np.frombuffer(hexlify(blob).upper(),
+                                                  np.uint8).reshape(n, 2 * size)
     out[:, width - 1] = 0x0A
     return out.tobytes().decode("utf-8")

@@ -216,6 +216,7 @@ class LogReader:
                 self._drops += block.drops
                 if block.items:
                     yield Batch(block.items, block.lines)
+                    self._lines = line_number  # iterating set it to each item's line
                 if block.stopped:
                     return
         except (OSError, EOFError, zlib.error) as err:  # e.g. a truncated or not-gzip .gz
@@ -230,7 +231,7 @@ class LogReader:
         '\\n' (a last line without one gets it); LineTooLong for a line longer than the cap
         (memory: about two blocks)."""
         cap, read, tail = self.max_line_bytes, self._stream.read, b""
-        first, lines = True, 0  # lines: in the blocks handed out so far
+        first = True
         while True:
             block = read(cap)
             if not block:
@@ -241,17 +242,17 @@ class LogReader:
                 block, first = block.removeprefix(_BOM), False
             chunk = tail + block if tail else block
             last = chunk.rfind(b"\n")
+            # self._lines: the lines of the blocks handed out so far
             if tail and last >= 0 and chunk.find(b"\n") > cap:
-                raise pycan.LineTooLong(f"line {lines + 1} is longer than {cap} bytes "
+                raise pycan.LineTooLong(f"line {self._lines + 1} is longer than {cap} bytes "
                                         "(is this a CAN log?)")
             tail = chunk[last + 1:]
             whole = chunk[:last + 1]
-            count = whole.count(b"\n")
             if len(tail) > cap:
-                raise pycan.LineTooLong(f"line {lines + count + 1} is longer than "
-                                        f"{cap} bytes (is this a CAN log?)")
+                number = self._lines + whole.count(b"\n") + 1
+                raise pycan.LineTooLong(f"line {number} is longer than {cap} bytes "
+                                        "(is this a CAN log?)")
             if whole:
-                lines += count
                 yield whole
 
     def _python_can_batches(self, reader_cls: type[Any]) -> Iterator[Batch]:
