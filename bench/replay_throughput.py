@@ -11,10 +11,10 @@ figure is the best CPU time (user + system) of the child. The cost per sensor fr
 (T(log) − T(one repetition)) / (N(log) − N(one repetition)), so start-up cancels; start-up
 is what remains of T(one repetition). Issue 14's goal: replay at least 1.5× faster.
 
-Then where replay's time goes, measured in this process over the same file, best of
-``--repeats``: read (the file's bytes, in the reader's blocks), parse (LogReader's
-batches: the sensor frames), pipeline (Pipeline.process per frame), write
-(CandumpWriter.write_all of each batch's outputs, as replay flushes them).
+Then where replay's time goes, measured in this process (with replay's GC setting) over
+the same file, best of ``--repeats``: read (the file's bytes, in the reader's blocks),
+parse (LogReader's batches: the sensor frames), pipeline (Pipeline.process per frame),
+write (CandumpWriter.write_all of each batch's outputs, as replay flushes them).
 
     .venv/bin/python bench/replay_throughput.py [--duration S] [--repeats N] [--estimator NAME]
 """
@@ -37,6 +37,7 @@ import cantools
 from rtrate.config.model import BUNDLED_CONFIG_PATH, load_config
 from rtrate.logs.files import MAX_LINE_BYTES, CandumpWriter, LogReader
 from rtrate.pipeline.pipeline import Pipeline
+from rtrate.replay import relax_gc
 from rtrate.sim.scenarios import load_scenario
 from rtrate.sim.simulation import simulate
 from rtrate.values import CanFrame
@@ -123,6 +124,7 @@ def end_to_end(long: Path, short: Path, directory: Path, estimator: str,
 
 def split(log: Path, estimator: str, repeats: int, directory: Path) -> tuple[dict[str, float], int]:
     """replay's stages in this process: {stage: µs per sensor frame}, and the sensor frames."""
+    relax_gc()  # as rtrate replay does
     config = load_config(BUNDLED_CONFIG_PATH)
     config = replace(config, estimator=replace(config.estimator, kind=estimator))
     best = dict.fromkeys(("read", "parse", "pipeline", "write"), float("inf"))

@@ -399,6 +399,14 @@ def _partial(path: Path) -> Path:
     return path.with_name(f".{path.name}.partial-{os.getpid()}")
 
 
+def relax_gc() -> None:
+    """Collect the young generation after 100,000 net allocations, not 700, for a process
+    that replays: a block's frames (some 1,300 tuples) alive at once would otherwise start a
+    collection per block, a twentieth of replay's time, and replay's frames (short-lived
+    tuples of numbers and bytes) make no reference cycles."""
+    gc.set_threshold(max(gc.get_threshold()[0], 100_000))
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``replay``."""
     p = sub.add_parser("replay", help="run the pipeline over a recorded CAN log")
@@ -422,10 +430,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_replay(args: argparse.Namespace) -> int:
     """``rtrate replay``: run the pipeline over a recorded log, print the summary; exit 1 if
     the input could not be read to its end (4 with ``--strict``, also for a malformed line)."""
-    # A block's frames (some 1,300 tuples) alive at once would start a collection of the
-    # young generation per block, a twentieth of replay's time; replay's frames, short-lived
-    # tuples of numbers and bytes, make no reference cycles. This process only replays.
-    gc.set_threshold(max(gc.get_threshold()[0], 100_000))
+    relax_gc()  # this process only replays
     summary = replay(
         Path(args.input), config_from_args(args),
         output=Path(args.output) if args.output else None,
