@@ -2,9 +2,10 @@
 
 The log: the paper scenario's simulated recording (seed 1, 2 s: PI and PD at 1 kHz, TI and
 five other ids), repeated whole (so that alive counters run on) to ``--duration`` seconds.
-The plain loop is what a user would write over the same file: one compiled regular
-expression per line for ``(ts) iface id#data``, and cantools' ``db.decode_message(id, data)``
-for the two sensor ids (the other lines skipped); it writes the number of frames decoded.
+The plain loop (bench/plain_decode_loop.py) is what a user would write over the same file:
+one compiled regular expression per line for ``(ts) iface id#data``, and cantools'
+``db.decode_message(id, data)`` for the two sensor ids (the other lines skipped); it writes
+the number of frames decoded.
 
 Both run as subprocesses, files in and files out, alternately, ``--repeats`` times; each
 figure is the best CPU time (user + system) of the child. The cost per sensor frame is
@@ -23,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import subprocess
 import sys
 import tempfile
@@ -44,6 +44,7 @@ from rtrate.values import CanFrame
 
 ROOT = Path(__file__).resolve().parent.parent
 DBC = ROOT / "dbc" / "rtrate.dbc"
+LOOP = Path(__file__).resolve().parent / "plain_decode_loop.py"
 SENSORS = ("PI_SENSOR", "PD_SENSOR")
 
 
@@ -60,25 +61,6 @@ def write_logs(directory: Path, duration_s: float) -> tuple[Path, Path, int]:
             writer.write_all([f._replace(timestamp_s=round(f.timestamp_s + k * span, 6))
                               for f in frames])
     return long, short, repetitions
-
-
-def plain_loop(log: Path, out: Path) -> None:
-    """The user's loop (module docstring)."""
-    db = cantools.database.load_file(DBC)
-    sensor_ids = {db.get_message_by_name(name).frame_id for name in SENSORS}
-    line_re = re.compile(r"\((\d+\.\d+)\) (\S+) ([0-9A-Fa-f]+)#([0-9A-Fa-f]*)")
-    decoded = 0
-    with open(log, encoding="utf-8") as lines:
-        for line in lines:
-            match = line_re.match(line)
-            if match is None:
-                continue
-            _ts, _iface, ident, data = match.groups()
-            frame_id = int(ident, 16)
-            if frame_id in sensor_ids:
-                db.decode_message(frame_id, bytes.fromhex(data))
-                decoded += 1
-    out.write_text(f"{decoded}\n", encoding="utf-8")
 
 
 def child_cpu_s(command: list[str]) -> float:
@@ -107,7 +89,7 @@ def end_to_end(long: Path, short: Path, directory: Path, estimator: str,
     commands: dict[str, Callable[[Path], list[str]]] = {
         "replay": lambda log: [py, "-m", "rtrate.cli", "replay", str(log), "--estimator",
                                estimator, "--output", str(directory / "out.log"), "--quiet"],
-        "loop": lambda log: [py, __file__, "--loop", str(log), str(directory / "loop.txt")],
+        "loop": lambda log: [py, str(LOOP), str(log), str(directory / "loop.txt")],
     }
     best = {(name, log): float("inf") for name in commands for log in (long, short)}
     for _ in range(repeats):
@@ -166,14 +148,10 @@ def split(log: Path, estimator: str, repeats: int, directory: Path) -> tuple[dic
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--duration", type=float, default=60.0, help="seconds of traffic")
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--duration", type=float, default=120.0, help="seconds of traffic")
+    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--estimator", default="isothermal", choices=("isothermal", "kalman"))
-    parser.add_argument("--loop", nargs=2, metavar=("LOG", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.loop:
-        plain_loop(Path(args.loop[0]), Path(args.loop[1]))
-        return
     with tempfile.TemporaryDirectory() as tmp:
         directory = Path(tmp)
         long, short, repetitions = write_logs(directory, args.duration)
