@@ -14,7 +14,8 @@ is what remains of T(one repetition). Issue 14's goal: replay at least 1.5× fas
 
 Then where replay's time goes, measured in this process (with replay's GC setting) over
 the same file, best of ``--repeats``: read (the file's bytes, in the reader's blocks),
-parse (LogReader's batches: the sensor frames), pipeline (Pipeline.process per frame),
+parse (LogReader's batches: the sensor frames), pipeline (Pipeline.process_many per batch, as
+replay without --csv),
 write (CandumpWriter.write_all of each batch's outputs, as replay flushes them).
 
     .venv/bin/python bench/replay_throughput.py [--duration S] [--repeats N] [--estimator NAME]
@@ -40,7 +41,6 @@ from rtrate.pipeline.pipeline import Pipeline
 from rtrate.replay import relax_gc
 from rtrate.sim.scenarios import load_scenario
 from rtrate.sim.simulation import simulate
-from rtrate.values import CanFrame
 
 ROOT = Path(__file__).resolve().parent.parent
 DBC = ROOT / "dbc" / "rtrate.dbc"
@@ -125,16 +125,9 @@ def split(log: Path, estimator: str, repeats: int, directory: Path) -> tuple[dic
         batches = [batch.items for batch in LogReader(log, id_filter=ids,
                                                       channel=config.can.channel).batches()]
         best["parse"] = min(best["parse"], clock() - start)
-        process = pipeline.process
-        outputs: list[list[CanFrame]] = []
+        process_many = pipeline.process_many
         start = clock()
-        for items in batches:
-            sent: list[CanFrame] = []
-            for item in items:
-                out = process(item)  # type: ignore[arg-type]  # sensor frames only here
-                if out:
-                    sent += out
-            outputs.append(sent)
+        outputs = [process_many(items) for items in batches]  # type: ignore[arg-type]  # frames only
         best["pipeline"] = min(best["pipeline"], clock() - start)
         sensor_frames = pipeline.counters.sensor_frames
         start = clock()

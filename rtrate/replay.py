@@ -8,11 +8,13 @@ import math
 import os
 import sys
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from operator import itemgetter
 from pathlib import Path
 from typing import TextIO
+
+import numpy as np
 
 from rtrate.config.args import add_config_argument, config_from_args
 from rtrate.config.model import Config
@@ -105,6 +107,26 @@ class _ClockResets:
         self.first = ""
         self._reader = reader
 
+    def scan(self, batch: Batch, last_s: float, jump_s: float, skew_s: float) -> float:
+        """:meth:`note` every restart among a batch of frames only; the last timestamp after it."""
+        frames: list[CanFrame] = batch.items  # type: ignore[assignment]
+        t = np.fromiter(map(_TIMESTAMP, frames), np.float64, len(frames))
+        before = np.empty_like(t)
+        before[0], before[1:] = last_s, t[:-1]
+        # the rule of the frame loop in replay(): forward beyond jump_s or back beyond skew_s
+        if last_s != _BEFORE_ANY and np.all(t >= before) and np.all(t - before <= jump_s):
+            return float(t[-1])
+        for frame in frames:
+            t_s = frame[0]
+            if t_s >= last_s:
+                if t_s - last_s > jump_s:
+                    self.note(t_s, last_s, frame, batch)
+                last_s = t_s
+            elif t_s < last_s - skew_s:
+                self.note(t_s, last_s, frame, batch)
+                last_s = t_s
+        return last_s
+
     def note(self, t_s: float, last_s: float, frame: CanFrame, batch: Batch) -> None:
         if last_s == _BEFORE_ANY:  # the first frame starts the clock
             return
@@ -156,6 +178,12 @@ class _Outputs:
 
 
 _ARBITRATION_ID = itemgetter(1)
+_TIMESTAMP = itemgetter(0)
+
+
+def _only_frames(items: Sequence[object]) -> bool:
+    """True when a batch holds CanFrames only (no bad line, no DROPCOUNT)."""
+    return bool(items) and items[0].__class__ is CanFrame and len(set(map(type, items))) == 1
 
 
 def check_start(start_s: float | None) -> None:
@@ -275,8 +303,18 @@ def replay(
                 outputs.add(pipeline.start(start_s))
                 last = start_s
             process, add = pipeline.process, outputs.add
+            # without a CSV (whose rows read the pipeline's state frame by frame) a batch of
+            # frames only goes to process_many at once (numpy through its steady stretches)
+            many = pipeline.process_many if csv is None else None
             try:
                 for batch in reader.batches():
+                    if many is not None and _only_frames(batch.items):
+                        last = resets.scan(batch, last, jump_s, skew_s)
+                        add(many(batch.items))  # type: ignore[arg-type]  # frames only
+                        outputs.flush()
+                        if meter:
+                            meter.update(reader.bytes_read)
+                        continue
                     for item in batch.items:
                         if item.__class__ is CanFrame:
                             t = item[0]

@@ -8,6 +8,9 @@ dp_b/dt = dp_i/dt + dp_d/dt; the default (null or dpi_dt) is the paper's dp_i/dt
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+
+import numpy as np
 
 from rtrate.config.model import Config
 from rtrate.estimators.base import EstimateValues, EstimatorBase
@@ -50,6 +53,13 @@ class IsothermalEstimator(EstimatorBase):
         # rate_output dpb_dt: dp_b/dt with the lag compensation (default: the paper's dp_i/dt)
         self._dpb_output = config.estimator.rate_output == "dpb_dt"
         self._last: tuple[float, float] | None = None  # (t, p_d) of the previous sample
+        self.rates_many: Callable[[np.ndarray, np.ndarray],
+                                  tuple[np.ndarray, np.ndarray, np.ndarray]] | None = (
+            None if self._dpb_output else self._rates_many)
+        """(RATE_DpDt Pa/s, p_b Pa, DEGRADED) of many samples at once (numpy arrays of p_i and
+        p_d, Pa), as :meth:`update_values` computes them one by one: the same IEEE operations
+        in the same order. None with the lag compensation (rate_output dpb_dt), whose every
+        sample depends on the one before (rtrate.pipeline.runs then goes frame by frame)."""
 
     def reset(self) -> None:
         """The isothermal formula keeps no state (the lag compensation its last sample)."""
@@ -83,6 +93,17 @@ class IsothermalEstimator(EstimatorBase):
         time_constant = 1.0 / (self._k_per_pa_s * p_i_floor)
         # p_b = p_i + p_d
         return (t_s, rate_pa_s, p_i_pa + p_d_pa, theta, health, reynolds, time_constant, bits)
+
+    def _rates_many(self, p_i_pa: np.ndarray, p_d_pa: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:attr:`rates_many`."""
+        # dp_i/dt = K p_i p_d  (eq. 10)
+        rate_i = self._k_per_pa_s * p_i_pa * p_d_pa
+        # Re = 2 |G|/(n π r μ), G = V/(R θ_a) dp_i/dt  (eqs. 4, 11)
+        reynolds = 2.0 * np.abs(self._g_per_rate * rate_i) / self._re_denominator
+        degraded = (reynolds > self._re_limit) | (np.abs(p_d_pa) >= self._pd_full_scale_pa)
+        # p_b = p_i + p_d
+        return rate_i, p_i_pa + p_d_pa, degraded
 
     def _lag_compensated(self, t: float, p_i: float, p_d: float, rate_i: float) -> float:
         """dp_b/dt = dp_i/dt + dp_d/dt|_k (lagcomp.py with β = K p_i, φ = −K p_d dp_i/dt)."""

@@ -34,9 +34,17 @@ import struct
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from enum import Enum
+from typing import NamedTuple
 
 from rtrate.errors import DbcError
-from rtrate.matrix.e2e import E2E_FIELDS, CounterVerdict, counter_verdict, crc_tables, e2e_crc
+from rtrate.matrix.e2e import (
+    E2E_FIELDS,
+    CounterVerdict,
+    CrcTables,
+    counter_verdict,
+    crc_tables,
+    e2e_crc,
+)
 from rtrate.matrix.layout import (
     ByteOrder,
     MessageLayout,
@@ -98,6 +106,21 @@ class DecodeResult:
     quantity: Quantity | None = None
 
 
+class SteadyForm(NamedTuple):
+    """What the compiled path accepts outright, for rtrate.pipeline.runs to check many frames at once.
+
+    A payload of 8 bytes is valid outright when its CRC is ``tables`` of bytes 0-6, byte 6 is
+    the expected alive counter (high nibble 0) and ``raw_lo <= bytes 0-1 <= raw_hi``; its
+    value is ``raw * scale + offset`` (Pa or K).
+    """
+
+    tables: CrcTables
+    raw_lo: int
+    raw_hi: int
+    scale: float
+    offset: float
+
+
 class SensorDecoder:
     """Turns the frames of one input message into samples of one quantity (Pa or K)."""
 
@@ -105,7 +128,7 @@ class SensorDecoder:
         "_counter", "_counter_shift", "_data_id", "_e2e", "_expected", "_intel", "_last_rejection",
         "_length", "_lost", "_offset", "_raw_max", "_raw_min", "_rejected", "_reserved_from",
         "_results", "_scale", "_sensor_max", "_sensor_min", "_sign_bit", "_top_shift", "_valid",
-        "_value", "_value_mask", "_value_shift", "decode_data", "layout", "quantity",
+        "_value", "_value_mask", "_value_shift", "decode_data", "layout", "quantity", "steady",
     )
 
     decode_data: Callable[[bytes], float | None]
@@ -174,6 +197,7 @@ class SensorDecoder:
         self._rejected = [0] * len(_VERDICTS)  # frames per verdict index, rejections only
         self._last_rejection = _INDEX[Verdict.IGNORED]
         self._results = tuple(DecodeResult(v, None, quantity) for v in _VERDICTS)
+        self.steady: SteadyForm | None = None  # set by _compile for the matrix's layout
         self.decode_data = self._compile()
 
     @property
@@ -196,6 +220,17 @@ class SensorDecoder:
     def reset_counter(self) -> None:
         """Accept the next frame whatever its counter (after start or an input timeout)."""
         self._expected = -1
+
+    @property
+    def expected_counter(self) -> int:
+        """The alive counter the compiled path accepts next; -1 when any is accepted (first frame)."""
+        return self._expected
+
+    def accept_steady(self, count: int, last_counter: int) -> None:
+        """Count ``count`` frames that :attr:`steady` found valid outright, the last with
+        ``last_counter``: the state :attr:`decode_data` leaves after them."""
+        self._valid += count
+        self._expected = (last_counter + 1) & 0x0F
 
     def decode_value(self, frame: CanFrame) -> float | None:
         """The value (Pa or K) of a valid frame of this input, else None; counts the verdict."""
@@ -302,6 +337,7 @@ class SensorDecoder:
         raw_lo = max(self._raw_min, self._sensor_min)
         raw_hi = min(self._raw_max, self._sensor_max, self._reserved_from - 1)
         scale, offset = self._scale, self._offset
+        self.steady = SteadyForm(crc_tables(self._data_id), raw_lo, raw_hi, scale, offset)
 
         def decode_data(data: bytes) -> float | None:
             try:

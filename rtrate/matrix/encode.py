@@ -20,6 +20,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import numpy as np
+
 from rtrate.errors import DbcError
 from rtrate.matrix.e2e import E2E_FIELDS, crc_tables
 from rtrate.matrix.layout import ByteOrder, MessageLayout, SignalLayout, UnitKind
@@ -31,6 +33,10 @@ _ZERO_C_K = 273.15
 _NO_ESTIMATE = frozenset({RateStatus.NOT_AVAILABLE, RateStatus.INITIALISING})
 _MARKER_STATUSES = _NO_ESTIMATE | {RateStatus.INVALID_INPUT}
 _EncodeValid = Callable[[float, float, RateStatus, float], tuple[bytes, RateStatus]]
+_EncodeValidMany = Callable[[np.ndarray, np.ndarray, np.ndarray, float], "EncodedBatch"]
+# an 8-byte BRAKE_RATE payload of the matrix's layout as E2E_FIELDS' fields (little endian)
+_PAYLOAD = np.dtype([("rate", "<u2"), ("pressure", "<u2"), ("bytes45", "<u2"), ("counter", "u1"),
+                     ("crc", "u1")])
 
 
 def _marker_raws(signal: SignalLayout, where: str) -> tuple[int, int]:
@@ -49,11 +55,17 @@ class BrakeRateEncoder:
 
     __slots__ = (
         "_e2e", "_pressure", "_pressure_markers", "_rate", "_rate_markers", "_status", "_temp_na",
-        "_temperature", "_value_mask", "encode_valid", "layout",
+        "_temperature", "_value_mask", "encode_valid", "encode_valid_many", "layout",
     )
 
     encode_valid: _EncodeValid
     """(payload, status sent) of an estimate (kPa/s, kPa, VALID or DEGRADED, °C); see below."""
+
+    encode_valid_many: _EncodeValidMany | None
+    """:attr:`encode_valid` of many estimates at once with numpy, for the matrix's layout (else
+    None): arrays of rates (kPa/s), pressures (kPa) and DEGRADED flags, all finite, and one
+    temperature (°C) give an :class:`EncodedBatch`, whose payloads are those calls of
+    encode_valid in order would give once they are stamped with their alive counters."""
 
     def __init__(
         self, layout: MessageLayout, data_id: int, e2e_enabled: bool, counter_start: int = 0
@@ -77,6 +89,7 @@ class BrakeRateEncoder:
         ) | self._status.pack((1 << self._status.length) - 1)
         self._e2e = E2EStamp(layout, "RATE", data_id, e2e_enabled, counter_start)
         self.layout = layout
+        self.encode_valid_many = None  # _compile_valid sets it for the matrix's layout
         self.encode_valid = self._compile_valid()
 
     def encode(
@@ -227,7 +240,63 @@ class BrakeRateEncoder:
             crc = low[rate_raw] ^ mid[pressure_raw] ^ high[bytes45] ^ tail[counter]
             return pack(rate_raw, pressure_raw, bytes45, counter, crc), status
 
+        tables = [np.array(table, np.uint8) for table in (low, mid, high, tail)]
+
+        def encode_valid_many(rate_kpa_s: np.ndarray, pressure_kpa: np.ndarray,
+                              degraded: np.ndarray, temperature_c: float) -> EncodedBatch:
+            # raw = floor(value * gain + bias + 0.5), as encode_valid computes it (IEEE doubles)
+            rate_raw = np.floor(rate_kpa_s * rate_gain + rate_bias + 0.5)
+            pressure_raw = np.floor(pressure_kpa * p_gain + p_bias + 0.5)
+            temperature_raw = floor(temperature_c * t_gain + t_bias + 0.5)
+            # a saturated value is not VALID
+            clipped = (rate_raw < rate_lo) | (rate_raw > rate_hi) | (pressure_raw < p_lo)
+            clipped |= pressure_raw > p_hi
+            if not t_lo <= temperature_raw <= t_hi:
+                clipped[:] = True
+                temperature_raw = t_lo if temperature_raw < t_lo else t_hi
+            if clipped.any():
+                rate_raw = np.clip(rate_raw, rate_lo, rate_hi)
+                pressure_raw = np.clip(pressure_raw, p_lo, p_hi)
+            status = (degraded | clipped).astype(np.uint16)  # VALID 0, DEGRADED 1
+            payload = np.empty(rate_raw.size, _PAYLOAD)
+            payload["rate"] = rate_raw
+            payload["pressure"] = pressure_raw
+            payload["bytes45"] = status | (temperature_raw << 8)
+            # CRC of bytes 0..5 (rtrate.matrix.e2e.CrcTables); byte 6's part comes with the counter
+            crc = tables[0][payload["rate"]] ^ tables[1][payload["pressure"]]
+            crc ^= tables[2][payload["bytes45"]]
+            return EncodedBatch(payload, crc, status, stamp, tables[3])
+
+        self.encode_valid_many = encode_valid_many
         return encode_valid
+
+
+class EncodedBatch:
+    """Many BRAKE_RATE payloads, all but the alive counter (:attr:`BrakeRateEncoder.encode_valid_many`).
+
+    ``status[k]`` is what encode_valid would send for estimate k (0 VALID, 1 DEGRADED);
+    :meth:`stamp` takes the payloads of estimates a to b − 1 with the encoder's next alive
+    counters, as that many calls of encode_valid would at this point of the output.
+    """
+
+    __slots__ = ("_crc", "_encoder_stamp", "_payload", "_tail", "status")
+
+    def __init__(self, payload: np.ndarray, crc: np.ndarray, status: np.ndarray,
+                 encoder_stamp: E2EStamp, tail: np.ndarray) -> None:
+        self._payload, self._crc, self.status = payload, crc, status
+        self._encoder_stamp, self._tail = encoder_stamp, tail
+
+    def stamp(self, a: int, b: int) -> list[bytes]:
+        """The payloads of estimates a to b − 1, with the next b − a alive counters."""
+        stamp = self._encoder_stamp
+        counter = stamp.next_counter
+        stamp.next_counter = (counter + b - a) & 0x0F
+        part = self._payload[a:b]
+        counters = (np.arange(counter, counter + b - a)) & 0x0F
+        part["counter"] = counters
+        # crc ^= K ^ L6[counter]  (rtrate.matrix.e2e.CrcTables.tail)
+        part["crc"] = self._crc[a:b] ^ self._tail[counters]
+        return part.view("V8").tolist()
 
 
 def _rate_status(status: RateStatus) -> RateStatus:

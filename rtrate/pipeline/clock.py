@@ -123,6 +123,17 @@ class OutputClock:
         """t0, the instant the clocks (re)started on, to the microsecond; -inf before the start."""
         return grid_s(self._start_us) if self._started else -math.inf
 
+    @property
+    def t_limit(self) -> float:
+        """No frame at or after this is quiet however fresh the pairs: the next DIAG, or the
+        bound beyond which a frame could be a jump (see :meth:`note_pair`)."""
+        return self._t_limit
+
+    @property
+    def stale_quiet_s(self) -> float:
+        """After a pair at t, frames before t + this (and before :attr:`t_limit`) are quiet."""
+        return self._stale_quiet_s
+
     def start(self, t_s: float) -> list[Due]:
         """Start the clocks at ``t_s`` to the microsecond (the daemon's start, or replay's first frame)."""
         start_us = micros(t_s)

@@ -38,6 +38,7 @@ from rtrate.matrix.encode import BrakeRateEncoder
 from rtrate.matrix.layout import load_dbc
 from rtrate.pipeline.clock import Due, DueKind, OutputClock, grid_s, micros
 from rtrate.pipeline.pairing import Pairer
+from rtrate.pipeline.runs import MIN_RUN, steady_runs
 from rtrate.pipeline.setup import frame_decoder, output_layout
 from rtrate.values import (
     HEALTH_BUS_REOPENED,
@@ -148,6 +149,7 @@ class Pipeline:
         self._p_d_value = inputs[_P_D].decode_data
         theta = inputs.get(_THETA_I)  # no identifier maps to THETA_I when it is None
         self._theta_value = theta.decode_data if theta is not None else lambda data: None
+        self._steady = steady_runs(self)  # process_many's numpy path, where every step has one
 
     # -- frames -----------------------------------------------------------------------
     def process(self, frame: CanFrame) -> list[CanFrame]:
@@ -195,6 +197,43 @@ class Pipeline:
         # counted there: an error frame (a bus error), another id, an input's remote/FD frame
         self.decoder.decode(frame)
         return out
+
+    def process_many(self, frames: Sequence[CanFrame]) -> list[CanFrame]:
+        """:meth:`process` of each frame in order, the frames to send concatenated.
+
+        Steady stretches of the batch (rtrate.pipeline.runs) are computed with numpy, every
+        other frame by :meth:`process`: the same frames out, byte for byte, and the same state
+        after. What :attr:`idle_sink` gets through a silence follows the frames the batch gave
+        before it (they are handed to the sink first), as with process() frame by frame.
+        """
+        out: list[CanFrame] = []
+        sink = self.idle_sink
+        if sink is None:
+            self._process_many(frames, out)
+            return out
+
+        def in_order(idle: list[CanFrame]) -> None:
+            if out:
+                sink(out[:])
+                out.clear()
+            sink(idle)
+
+        self.idle_sink = in_order
+        try:
+            self._process_many(frames, out)
+        finally:
+            self.idle_sink = sink
+        return out
+
+    def _process_many(self, frames: Sequence[CanFrame], out: list[CanFrame]) -> None:
+        if self._steady is not None and len(frames) >= MIN_RUN:
+            self._steady.process(frames, out)
+            return
+        process = self.process
+        for frame in frames:
+            result = process(frame)
+            if result:
+                out += result
 
     def start(self, t_s: float) -> list[CanFrame]:
         """Start the clocks at ``t_s`` (the daemon's start; replay starts on its first frame)."""
@@ -321,6 +360,33 @@ class Pipeline:
     def rate_frame_id(self) -> int:
         """Arbitration id of the BRAKE_RATE output."""
         return self._rate_id
+
+    @property
+    def rate_frame_extended(self) -> bool:
+        """Whether the BRAKE_RATE output has a 29-bit identifier."""
+        return self._rate_ext
+
+    @property
+    def channel(self) -> str:
+        """The channel the output frames name (can.channel)."""
+        return self._channel
+
+    @property
+    def min_p_i_pa(self) -> float:
+        """PI samples below this are implausible (estimator.isothermal.min_p_i_pa)."""
+        return self._min_p_i_pa
+
+    def note_steady_outputs(self, last_pair: MeasurementValues, last_frame: CanFrame,
+                            last_status: RateStatus, valid: int, degraded: int) -> None:
+        """rtrate.pipeline.runs published ``valid`` + ``degraded`` BRAKE_RATE frames, the last
+        ``last_frame`` for ``last_pair``: the state :meth:`_publish` leaves after them."""
+        self._pair_values = last_pair
+        self._estimate_values = self._update_values(*last_pair)
+        self._note_pair(last_pair[0])
+        self._last_status = last_status
+        self._status_counts[RateStatus.VALID] += valid
+        self._status_counts[RateStatus.DEGRADED] += degraded
+        self.last_data_frame = last_frame
 
     def describe_rate_frame(self, data: bytes) -> tuple[float | None, float | None, int, float | None]:
         """(rate kPa/s, pressure kPa, status, temperature °C) of a BRAKE_RATE payload; None for markers."""

@@ -1,0 +1,260 @@
+"""Steady runs: :meth:`Pipeline.process_many` over a batch of frames, numpy where nothing but estimates happen.
+
+Most of a recording is *steady*: PI and PD frames in time order, each CRC-valid with the next
+alive counter and a value in range, every PD frame paired, and no keep-alive, RTRATE_DIAG
+page or restart due before the next frame. There :meth:`Pipeline.process` does the same
+steps for every frame (decode; hold the PI sample; pair the PD sample, estimate, encode),
+and :class:`SteadyRuns` does them with numpy for a whole stretch of a batch at once. Every
+other frame goes to ``process`` on its own, so the frames out, byte for byte, and the
+pipeline's state after the batch are those of ``process`` frame by frame
+(tests/test_steady_runs.py pins the two with hypothesis).
+
+A frame k belongs to a steady run starting at s <= k when all of these hold:
+
+    batch  a classic data frame of PI or PD, 8 bytes, CRC valid, raw value valid outright
+           (decode.py's SteadyForm); PI: p_i >= min_p_i; alive counter = the previous frame of
+           its input in the batch + 1 (mod 16); t_k finite, t_k >= t_(k−1); PD: |t_k − t_j| <=
+           max_skew for the latest PI frame j before it; t_k < t_p + stale_quiet for the latest
+           PD frame p before it (what OutputClock.note_pair makes quiet)
+    run    t_s >= clock.last_t; t_k < clock.t_limit; frames up to the run's first PD frame
+           t_k < clock.quiet_until; the run's first PI and first PD frames carry the counter
+           their decoders expect; PD frames before the run's first PI frame pair with the
+           pairer's held PI sample
+
+The batch conditions look at neighbours that may lie before s, in which case the run
+conditions judge the same thing from the pipeline's state; both must hold, so a frame is
+only ever taken as steady when ``process`` would find it so. A run shorter than MIN_RUN
+frames costs more in numpy calls than ``process`` does and goes frame by frame.
+
+Only for configurations with a numpy form of every step: the decoders' SteadyForm, the
+estimator's ``rates_many`` (the isothermal one without lag compensation) and the encoder's
+``encode_valid_many``; :func:`steady_runs` gives None otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from functools import lru_cache
+from itertools import repeat
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from rtrate.matrix.decode import SensorDecoder, SteadyForm
+from rtrate.matrix.e2e import CrcTables
+from rtrate.matrix.encode import EncodedBatch
+from rtrate.values import CanFrame, Quantity, RateStatus
+
+if TYPE_CHECKING:
+    from rtrate.pipeline.pipeline import Pipeline
+
+MIN_RUN = 24  # frames; below, process() frame by frame is the cheaper
+_ZERO_C_K = 273.15
+_KPA = 1e-3
+_new = tuple.__new__
+_FALSE = repeat(False)
+_STATUS = (RateStatus.VALID, RateStatus.DEGRADED)
+
+
+@lru_cache(maxsize=16)
+def _np_tables(tables: CrcTables) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    return tuple(np.array(table, np.uint8) for table in tables)  # type: ignore[return-value]
+
+
+class _Input:
+    """One sensor input's numpy form."""
+
+    __slots__ = ("decoder", "ext", "form", "ident", "tables")
+
+    def __init__(self, decoder: SensorDecoder, form: SteadyForm) -> None:
+        self.decoder, self.form = decoder, form
+        self.ident, self.ext = decoder.layout.frame_id, decoder.layout.is_extended
+        self.tables = _np_tables(form.tables)
+
+
+class _Batch:
+    """The batch conditions of every frame (module docstring), and each PD frame's estimate and
+    payload as a steady run would give them (the pair with the latest PI frame before it)."""
+
+    __slots__ = ("bad", "byte6", "encoded", "is_pd", "is_pi", "n", "next_pd", "next_pi", "p_d",
+                 "p_i", "p_i_t", "pd_at", "pi_at", "t", "t_pd", "value")
+
+    def __init__(self, frames: Sequence[CanFrame], runs: SteadyRuns) -> None:
+        p_i, p_d = runs.p_i, runs.p_d
+        n = self.n = len(frames)
+        times, ids, payloads, extended, _, error, remote, fd = zip(*frames)
+        t = self.t = np.array(times, np.float64)
+        ident = np.array(ids, np.int64)
+        joined = b"".join(payloads)
+        plain: np.ndarray | None = None  # which frames are classic data frames of 8 bytes; None: all
+        if len(joined) != 8 * n or max(map(len, payloads)) != 8:
+            plain = np.fromiter(map(len, payloads), np.int64, n) == 8
+            joined = b"".join(p if len(p) == 8 else bytes(8) for p in payloads)  # zeros: never steady
+        if any(error) or any(remote) or any(fd):
+            flagged = np.array(error, np.bool_) | np.array(remote, np.bool_) | np.array(fd, np.bool_)
+            plain = ~flagged if plain is None else plain & ~flagged
+        is_pi, is_pd = ident == p_i.ident, ident == p_d.ident
+        if not all(extended) or not p_i.ext or not p_d.ext:
+            ext = np.array(extended, np.bool_)
+            is_pi &= ext == p_i.ext
+            is_pd &= ext == p_d.ext
+        if plain is not None:
+            is_pi &= plain
+            is_pd &= plain
+        self.is_pi, self.is_pd = is_pi, is_pd
+        data = np.frombuffer(joined, np.uint8).reshape(n, 8)
+        # the E2E_FIELDS of each payload: bytes 0-1, 2-3, 4-5 (little endian), 6, 7
+        fields = np.frombuffer(joined, _FIELDS)
+        b01, b23, b45 = fields["b01"], fields["b23"], fields["b45"]
+        byte6 = self.byte6 = data[:, 6]
+        ok = np.zeros(n, np.bool_)
+        value = self.value = np.zeros(n, np.float64)
+        for sensor, mask in ((p_i, is_pi), (p_d, is_pd)):
+            low, mid, high, tail = sensor.tables
+            form = sensor.form
+            # crc = low[bytes 0-1] ^ mid[bytes 2-3] ^ high[bytes 4-5] ^ tail[byte 6]
+            good = mask & ((low[b01] ^ mid[b23] ^ high[b45] ^ tail[byte6]) == data[:, 7])
+            good &= (form.raw_lo <= b01) & (b01 <= form.raw_hi)
+            # si = raw * scale + offset
+            np.copyto(value, b01 * form.scale + form.offset, where=mask)
+            # alive counter: the previous frame of this input + 1 (so 0 to 15; the input's first
+            # frame in the batch is the first of its run, and _run_end checks it)
+            at = np.flatnonzero(mask)
+            good[at[1:]] &= byte6[at[1:]] == ((byte6[at[:-1]] + 1) & 0x0F)
+            ok |= good
+        ok &= ~is_pi | (value >= runs.min_p_i_pa)
+        ok &= np.isfinite(t)
+        ok[1:] &= t[1:] >= t[:-1]
+        index = np.arange(n)
+        # the latest PI frame at or before k; the latest PD frame before k (-1: none)
+        prev_pi = np.maximum.accumulate(np.where(is_pi, index, -1))
+        prev_pd = np.empty(n, np.int64)
+        prev_pd[0] = -1
+        prev_pd[1:] = np.maximum.accumulate(np.where(is_pd, index, -1))[:-1]
+        pd_at = self.pd_at = np.flatnonzero(is_pd)
+        self.pi_at = np.flatnonzero(is_pi)
+        j = prev_pi[pd_at]
+        t_pd = self.t_pd = t[pd_at]
+        self.p_i_t, self.p_i, self.p_d = t[j], value[j], value[pd_at]
+        ok[pd_at] &= (j >= 0) & (np.abs(t_pd - self.p_i_t) <= runs.max_skew_s)
+        ok &= (prev_pd < 0) | (t < t[prev_pd] + runs.stale_quiet_s)
+        self.bad = np.flatnonzero(~ok)
+        # the first PI / PD frame at or after k (n: none)
+        self.next_pi = np.minimum.accumulate(np.where(is_pi, index, n)[::-1])[::-1]
+        self.next_pd = np.minimum.accumulate(np.where(is_pd, index, n)[::-1])[::-1]
+        # every PD frame's estimate and payload as a steady run gives them
+        rate_pa_s, p_b_pa, degraded = runs.rates_many(self.p_i, self.p_d)
+        self.encoded = runs.encode_many(rate_pa_s * _KPA, p_b_pa * _KPA, degraded,
+                                        runs.theta_a_k - _ZERO_C_K)
+
+
+_FIELDS = np.dtype([("b01", "<u2"), ("b23", "<u2"), ("b45", "<u2"), ("b6", "u1"), ("b7", "u1")])
+
+
+class SteadyRuns:
+    """:meth:`Pipeline.process_many`'s numpy path; see the module docstring."""
+
+    def __init__(self, pipeline: Pipeline, p_i: _Input, p_d: _Input,
+                 rates_many: Callable[[np.ndarray, np.ndarray],
+                                      tuple[np.ndarray, np.ndarray, np.ndarray]],
+                 encode_many: Callable[[np.ndarray, np.ndarray, np.ndarray, float], EncodedBatch],
+                 theta_a_k: float) -> None:
+        self._pipeline = pipeline
+        self.p_i, self.p_d = p_i, p_d
+        self.rates_many = rates_many
+        self.encode_many = encode_many
+        self.theta_a_k = theta_a_k
+        self.min_p_i_pa = pipeline.min_p_i_pa
+        self.max_skew_s = pipeline.pairer.max_skew_s
+        self.stale_quiet_s = pipeline.clock.stale_quiet_s
+
+    def process(self, frames: Sequence[CanFrame], out: list[CanFrame]) -> None:
+        """Append to ``out`` what ``pipeline.process`` gives for each of ``frames``, in order."""
+        process = self._pipeline.process
+        batch = _Batch(frames, self)
+        n, bad = batch.n, batch.bad.tolist()
+        bad.append(n)
+        s, next_bad = 0, 0
+        while s < n:
+            while bad[next_bad] < s:
+                next_bad += 1
+            e = self._run_end(batch, s, bad[next_bad])
+            if e - s < MIN_RUN:
+                for frame in frames[s:e + 1]:  # the short run and the frame that ends it
+                    result = process(frame)
+                    if result:
+                        out += result
+                s = e + 1
+            else:
+                self._steady(batch, s, e, out)
+                s = e
+
+    def _run_end(self, batch: _Batch, s: int, e: int) -> int:
+        """The end of the steady run from ``s`` (module docstring), at most ``e``.
+
+        A PD frame before the run's first PI frame ends it (so that every PD frame of a run
+        pairs with a PI frame of it, as _Batch computed): it goes frame by frame.
+        """
+        pipeline = self._pipeline
+        clock = pipeline.clock
+        t = batch.t
+        if e <= s or t[s] < clock.last_t:
+            return s
+        e = s + int(np.searchsorted(t[s:e], clock.t_limit, "left"))
+        first_pd, first_pi = int(batch.next_pd[s]), int(batch.next_pi[s])
+        if first_pd < first_pi:
+            return min(first_pd, e)
+        upto = min(first_pd + 1, e)  # the frames judged on the clock's quiet_until
+        quiet = s + int(np.searchsorted(t[s:upto], clock.quiet_until, "left"))
+        if quiet < upto:
+            e = quiet
+        if first_pi < e and batch.byte6[first_pi] != self.p_i.decoder.expected_counter:
+            e = first_pi
+        if first_pd < e and batch.byte6[first_pd] != self.p_d.decoder.expected_counter:
+            e = first_pd
+        return e
+
+    def _steady(self, batch: _Batch, s: int, e: int, out: list[CanFrame]) -> None:
+        """Frames s to e − 1, a steady run: their outputs and the pipeline's state after them."""
+        pipeline = self._pipeline
+        t, value, byte6 = batch.t, batch.value, batch.byte6
+        pi_a, pi_b = np.searchsorted(batch.pi_at, (s, e)).tolist()
+        pd_a, pd_b = np.searchsorted(batch.pd_at, (s, e)).tolist()
+        if pi_b > pi_a:
+            last = int(batch.pi_at[pi_b - 1])
+            self.p_i.decoder.accept_steady(pi_b - pi_a, int(byte6[last]))
+            pipeline.pairer.add_p_i(float(t[last]), float(value[last]))
+        if pd_b > pd_a:
+            last = int(batch.pd_at[pd_b - 1])
+            self.p_d.decoder.accept_steady(pd_b - pd_a, int(byte6[last]))
+            produced = list(map(_new, repeat(CanFrame), zip(
+                batch.t_pd[pd_a:pd_b].tolist(), repeat(pipeline.rate_frame_id),
+                batch.encoded.stamp(pd_a, pd_b), repeat(pipeline.rate_frame_extended),
+                repeat(pipeline.channel), _FALSE, _FALSE, _FALSE)))
+            out += produced
+            status = batch.encoded.status[pd_a:pd_b]
+            degraded = int(np.count_nonzero(status))
+            k = pd_b - 1
+            last_pair = (float(batch.t_pd[k]), float(batch.p_i[k]), float(batch.p_d[k]), None,
+                         float(batch.p_i_t[k]))
+            pipeline.note_steady_outputs(last_pair, produced[-1], _STATUS[int(status[-1])],
+                                         pd_b - pd_a - degraded, degraded)
+        pipeline.clock.last_t = float(t[e - 1])
+
+
+def steady_runs(pipeline: Pipeline) -> SteadyRuns | None:
+    """The numpy path of ``pipeline``, or None where a step has no numpy form."""
+    decoder = pipeline.decoder
+    encode_many = pipeline.rate_encoder.encode_valid_many
+    rates_many = getattr(pipeline.estimator, "rates_many", None)
+    if rates_many is None or encode_many is None or Quantity.THETA_I in decoder.quantities:
+        return None
+    inputs = []
+    for quantity in (Quantity.P_I, Quantity.P_D):
+        sensor = decoder.decoder(quantity)
+        if sensor.steady is None:
+            return None
+        inputs.append(_Input(sensor, sensor.steady))
+    if inputs[0].ident == inputs[1].ident and inputs[0].ext == inputs[1].ext:
+        return None
+    return SteadyRuns(pipeline, inputs[0], inputs[1], rates_many, encode_many, pipeline.config.ambient.temperature_k)
