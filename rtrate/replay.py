@@ -8,8 +8,9 @@ import math
 import os
 import sys
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import repeat
 from operator import itemgetter
 from pathlib import Path
 from typing import TextIO
@@ -28,7 +29,7 @@ from rtrate.logs.files import (
     DropCount,
     LogReader,
 )
-from rtrate.pipeline.pipeline import Pipeline
+from rtrate.pipeline.pipeline import Measured, Pipeline
 from rtrate.values import CanFrame, RateStatus
 
 CSV_HEADER = "t_s,p_i_kpa,p_d_kpa,p_b_kpa,dpdt_kpa_s,temperature_c,status\n"
@@ -138,27 +139,32 @@ class _ClockResets:
 
 class _Outputs:
     """The frames replay sends, in order: to the output log a list at a time (:meth:`flush`,
-    after each batch of input), to the CSV (a row per BRAKE_RATE frame) as they come, since
-    a row reads the pipeline's state of that moment."""
+    after each batch of input), to the CSV a row per BRAKE_RATE frame, with the p_i and p_d
+    of the pair it was published for (Pipeline.process_many's ``measured``)."""
 
-    __slots__ = ("_csv", "_pending", "_pipeline", "_rate_id", "_summary", "_writer", "add")
+    __slots__ = ("_csv", "_pending", "_pipeline", "_rate_id", "_summary", "_writer")
 
     def __init__(self, writer: CandumpWriter | None, csv: TextIO | None, pipeline: Pipeline,
                  summary: ReplaySummary) -> None:
         self._writer, self._csv, self._pipeline, self._summary = writer, csv, pipeline, summary
         self._rate_id = pipeline.rate_frame_id
         self._pending: list[CanFrame] = []
-        # add(frames): without a CSV only a list extend (the per-frame cost of the outputs)
-        self.add: Callable[[list[CanFrame]], None] = (
-            self._pending.extend if csv is None else self._add_with_rows)
 
-    def _add_with_rows(self, frames: list[CanFrame]) -> None:
+    @property
+    def wants_measured(self) -> bool:
+        """Whether :meth:`add` needs each frame's pair (for the CSV)."""
+        return self._csv is not None
+
+    def add(self, frames: list[CanFrame], measured: list[Measured | None] | None) -> None:
+        """Frames to send, and (with a CSV) each one's pair or None; ``measured`` None: no pair."""
         self._pending += frames
-        csv, rate_id, row = self._csv, self._rate_id, self._pipeline.csv_row
-        assert csv is not None
-        for frame in frames:
-            if frame.arbitration_id == rate_id:
-                csv.write(row(frame))
+        csv = self._csv
+        if csv is None:
+            return
+        rate_id, row = self._rate_id, self._pipeline.csv_row
+        pairs = repeat(None) if measured is None else measured
+        csv.write("".join([row(frame, m) for frame, m in zip(frames, pairs)
+                           if frame.arbitration_id == rate_id]))
 
     def flush(self) -> None:
         """Write what was added since the last flush to the output log, and count the DIAG frames."""
@@ -171,9 +177,10 @@ class _Outputs:
             self._writer.write_all(pending)
         pending.clear()
 
-    def idle(self, frames: list[CanFrame]) -> None:
-        """What a silence owes, written at once: an hour's keep-alives never sit in memory."""
-        self.add(frames)
+    def idle(self, frames: list[CanFrame], measured: list[Measured | None] | None) -> None:
+        """What a silence owes (or the frames before it), written at once: an hour's
+        keep-alives never sit in memory."""
+        self.add(frames, measured)
         self.flush()
 
 
@@ -300,17 +307,17 @@ def replay(
             pipeline.idle_sink = outputs.idle
             last = _BEFORE_ANY
             if start_s is not None:
-                outputs.add(pipeline.start(start_s))
+                outputs.add(pipeline.start(start_s), None)
                 last = start_s
-            process, add = pipeline.process, outputs.add
-            # without a CSV (whose rows read the pipeline's state frame by frame) a batch of
-            # frames only goes to process_many at once (numpy through its steady stretches)
-            many = pipeline.process_many if csv is None else None
+            process, many, add = pipeline.process, pipeline.process_many, outputs.add
+            measured_of = pipeline.measured_of if outputs.wants_measured else None
             try:
                 for batch in reader.batches():
-                    if many is not None and _only_frames(batch.items):
+                    if _only_frames(batch.items):  # at once (numpy through steady stretches)
                         last = resets.scan(batch, last, jump_s, skew_s)
-                        add(many(batch.items))  # type: ignore[arg-type]  # frames only
+                        measured: list[Measured | None] | None = (
+                            [] if measured_of is not None else None)
+                        add(many(batch.items, measured), measured)  # type: ignore[arg-type]
                         outputs.flush()
                         if meter:
                             meter.update(reader.bytes_read)
@@ -327,7 +334,8 @@ def replay(
                                 last = t
                             out = process(item)
                             if out:
-                                add(out)
+                                add(out, None if measured_of is None else
+                                    [*repeat(None, len(out) - 1), measured_of(out[-1])])
                         elif isinstance(item, BadLine):
                             summary.bad_lines += 1
                             report = f"{item.where()}: {item.reason}: {item.text!r}"

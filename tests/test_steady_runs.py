@@ -7,7 +7,8 @@ reserved, PI below its plausible minimum, wrong lengths, error, remote and FD fr
 ids, p_d at full scale: DEGRADED), is cut into batches at random points. Through
 process_many batch by batch and through process frame by frame it gives the same frames in
 the same order (with replay's idle sink, which gets what silences owe, in its place among
-them), the same counters and the same state after (the frames that follow are the same).
+them), each with the same pair (the CSV's p_i and p_d), the same counters and the same state
+after (the frames that follow are the same).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from hypothesis import strategies as st
 
 from rtrate.config.model import BUNDLED_CONFIG_PATH, Config, load_config
 from rtrate.matrix.e2e import e2e_crc
-from rtrate.pipeline.pipeline import Pipeline
+from rtrate.pipeline.pipeline import Measured, Pipeline
 from rtrate.sim.scenarios import load_scenario
 from rtrate.sim.simulation import simulate
 from rtrate.values import CanFrame
@@ -111,18 +112,26 @@ KINDS = ("crc", "repeat", "jump", "lose", "pi_gap", "stale", "swap", "reserved",
 
 
 def run(config: Config, frames: list[CanFrame], cuts: list[int], many: bool
-        ) -> tuple[list[CanFrame], Pipeline]:
-    """Everything the pipeline sends (the idle sink's frames in their place), and the pipeline."""
+        ) -> tuple[list[tuple[CanFrame, Measured | None]], Pipeline]:
+    """Everything the pipeline sends (the idle sink's frames in their place), each with the
+    pair it was published for (the CSV's p_i and p_d), and the pipeline."""
     pipeline = Pipeline(config)
-    sent: list[CanFrame] = []
-    pipeline.idle_sink = sent.extend
+    sent: list[tuple[CanFrame, Measured | None]] = []
+
+    def sink(frames: list[CanFrame], measured: list[Measured | None] | None) -> None:
+        sent.extend(zip(frames, measured or [None] * len(frames)))
+
+    pipeline.idle_sink = sink
     bounds = [0, *sorted({c % (len(frames) + 1) for c in cuts}), len(frames)]
     for a, b in pairwise(bounds):
         if many:
-            sent += pipeline.process_many(frames[a:b])
+            measured: list[Measured | None] = []
+            out = pipeline.process_many(frames[a:b], measured)
+            assert len(measured) == len(out)
+            sent += zip(out, measured)
         else:
             for frame in frames[a:b]:
-                sent += pipeline.process(frame)
+                sent += [(f, pipeline.measured_of(f)) for f in pipeline.process(frame)]
     return sent, pipeline
 
 

@@ -85,7 +85,7 @@ class Recorder:
         """Keep an output frame, its CSV row, and the frame-to-output latency."""
         self.outputs.append((frame, sent, cause))
         if frame.arbitration_id == pipeline.rate_frame_id and cause is not Cause.STOP:
-            self.csv_rows.append(pipeline.csv_row(frame))
+            self.csv_rows.append(pipeline.csv_row(frame, pipeline.measured_of(frame)))
             if cause is Cause.FRAME and frame is pipeline.last_data_frame:
                 self.latency_s.append(time.time() - frame.timestamp_s)
 

@@ -72,6 +72,11 @@ IDLE_CHUNK_S = 1.0
 # before epoch stamps would otherwise owe 55 years of keep-alives); it only restarts the clock
 MAX_FILLED_SILENCE_S = 86_400.0
 _new_tuple = tuple.__new__  # CanFrame(...) without its keyword defaults: 0.21 µs, not 0.66
+_STATUS_NAMES = {int(s): s.name for s in RateStatus}
+Measured = tuple[float, float]  # (p_i, p_d) in Pa of a published pair
+# where a silence's frames go (replay's): the frames, and per frame its Measured or None
+# (None for the whole list: no pair among them)
+IdleSink = Callable[[list[CanFrame], "list[Measured | None] | None"], None]
 
 
 @dataclass(slots=True)
@@ -118,7 +123,7 @@ class Pipeline:
         self._channel = can.channel
         self._jump_s = config.timing.timestamp_jump_s
         # replay's: where process() hands what a silence owes before the frame ending it (below)
-        self.idle_sink: Callable[[list[CanFrame]], None] | None = None
+        self.idle_sink: IdleSink | None = None
         self._estimator_code = ESTIMATOR_CODES.get(self.estimator.name, 15)
         # bound methods of the per-frame steps, looked up once
         self._tick = self.clock.tick
@@ -136,6 +141,8 @@ class Pipeline:
         self.last_data_frame: CanFrame | None = None  # the BRAKE_RATE frame of the last pair
         self._rate_layout = rate_layout
         self._rate_status = rate_layout.signal("RATE_Status")
+        self._described = tuple(rate_layout.signal(name) for name in
+                                ("RATE_DpDt", "RATE_Pressure", "RATE_Temperature"))
         self._last_status = RateStatus.INITIALISING
         self._sticky_bits = 0
         inputs = {q: self.decoder.decoder(q) for q in self.decoder.quantities}
@@ -167,7 +174,7 @@ class Pipeline:
         elif _isfinite(t):
             if t - clock.last_t > self._jump_s and self.idle_sink is not None:
                 for idle in self.idle_frames(t):  # a silence ends: what the daemon sent through it
-                    self.idle_sink(idle)
+                    self.idle_sink(idle, None)
             out = self._render(self._tick(t))
         else:  # no time to act on: nothing is due, nothing decoded (only here: NaN and ±inf fail above)
             self._counters.bad_timestamps += 1
@@ -198,42 +205,65 @@ class Pipeline:
         self.decoder.decode(frame)
         return out
 
-    def process_many(self, frames: Sequence[CanFrame]) -> list[CanFrame]:
+    def process_many(self, frames: Sequence[CanFrame],
+                     measured: list[Measured | None] | None = None) -> list[CanFrame]:
         """:meth:`process` of each frame in order, the frames to send concatenated.
 
         Steady stretches of the batch (rtrate.pipeline.runs) are computed with numpy, every
         other frame by :meth:`process`: the same frames out, byte for byte, and the same state
         after. What :attr:`idle_sink` gets through a silence follows the frames the batch gave
         before it (they are handed to the sink first), as with process() frame by frame.
+        With ``measured``, it gets one item per frame returned (or handed to the sink before
+        a silence): the (p_i, p_d) in Pa of the pair a BRAKE_RATE frame was published for,
+        else None (:meth:`measured_of` frame by frame; the CSV's columns).
         """
         out: list[CanFrame] = []
         sink = self.idle_sink
         if sink is None:
-            self._process_many(frames, out)
+            self._process_many(frames, out, measured)
             return out
 
-        def in_order(idle: list[CanFrame]) -> None:
-            if out:
-                sink(out[:])
+        def in_order(idle: list[CanFrame], none: list[Measured | None] | None) -> None:
+            if out:  # what the batch gave before the silence first
+                sink(out[:], None if measured is None else measured[:])
                 out.clear()
-            sink(idle)
+                if measured is not None:
+                    measured.clear()
+            sink(idle, none)
 
         self.idle_sink = in_order
         try:
-            self._process_many(frames, out)
+            self._process_many(frames, out, measured)
         finally:
             self.idle_sink = sink
         return out
 
-    def _process_many(self, frames: Sequence[CanFrame], out: list[CanFrame]) -> None:
+    def _process_many(self, frames: Sequence[CanFrame], out: list[CanFrame],
+                      measured: list[Measured | None] | None) -> None:
         if self._steady is not None and len(frames) >= MIN_RUN:
-            self._steady.process(frames, out)
+            self._steady.process(frames, out, measured)
             return
+        self.process_each(frames, out, measured)
+
+    def process_each(self, frames: Sequence[CanFrame], out: list[CanFrame],
+                     measured: list[Measured | None] | None) -> None:
+        """:meth:`process` of each frame, appended to ``out`` (and ``measured``, see process_many)."""
         process = self.process
         for frame in frames:
             result = process(frame)
             if result:
                 out += result
+                if measured is not None:
+                    measured += [None] * len(result)
+                    measured[-1] = self.measured_of(result[-1])
+
+    def measured_of(self, frame: CanFrame) -> Measured | None:
+        """(p_i, p_d) in Pa of the pair ``frame`` was published for, if it is the last BRAKE_RATE
+        frame of a pair (:attr:`last_data_frame`); else None."""
+        values = self._pair_values
+        if frame is not self.last_data_frame or values is None:
+            return None
+        return values[1], values[2]
 
     def start(self, t_s: float) -> list[CanFrame]:
         """Start the clocks at ``t_s`` (the daemon's start; replay starts on its first frame)."""
@@ -390,23 +420,20 @@ class Pipeline:
 
     def describe_rate_frame(self, data: bytes) -> tuple[float | None, float | None, int, float | None]:
         """(rate kPa/s, pressure kPa, status, temperature °C) of a BRAKE_RATE payload; None for markers."""
-        layout = self._rate_layout
         values: list[float | None] = []
-        for name in ("RATE_DpDt", "RATE_Pressure", "RATE_Temperature"):
-            sig = layout.signal(name)
+        for sig in self._described:
             raw = sig.raw(data)
             reserved = sig.reserved_from
             values.append(None if reserved is not None and raw >= reserved else sig.physical(raw))
-        status = layout.signal("RATE_Status").raw(data)
-        return values[0], values[1], status, values[2]
+        return values[0], values[1], self._rate_status.raw(data), values[2]
 
-    def csv_row(self, frame: CanFrame) -> str:
-        """One replay CSV row for a BRAKE_RATE frame (columns of replay.CSV_HEADER)."""
+    def csv_row(self, frame: CanFrame, measured: Measured | None) -> str:
+        """One replay CSV row for a BRAKE_RATE frame (columns of replay.CSV_HEADER), with the
+        (p_i, p_d) in Pa of its pair (:meth:`measured_of`, process_many's ``measured``)."""
         rate, pressure, status, temperature = self.describe_rate_frame(frame.data)
-        m = self.last_measurement if frame is self.last_data_frame else None
-        p_i = f"{m.p_i_pa * _KPA:.3f}" if m else ""
-        p_d = f"{m.p_d_pa * _KPA:.4f}" if m else ""
-        name = RateStatus(status).name if status in RateStatus._value2member_map_ else str(status)
+        p_i = f"{measured[0] * _KPA:.3f}" if measured else ""
+        p_d = f"{measured[1] * _KPA:.4f}" if measured else ""
+        name = _STATUS_NAMES.get(status) or str(status)
         return (
             f"{frame.timestamp_s:.6f},{p_i},{p_d},{_fmt(pressure, 2)},{_fmt(rate, 0)},"
             f"{_fmt(temperature, 0)},{name}\n"

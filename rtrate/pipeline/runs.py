@@ -168,9 +168,11 @@ class SteadyRuns:
         self.max_skew_s = pipeline.pairer.max_skew_s
         self.stale_quiet_s = pipeline.clock.stale_quiet_s
 
-    def process(self, frames: Sequence[CanFrame], out: list[CanFrame]) -> None:
-        """Append to ``out`` what ``pipeline.process`` gives for each of ``frames``, in order."""
-        process = self._pipeline.process
+    def process(self, frames: Sequence[CanFrame], out: list[CanFrame],
+                measured: list[tuple[float, float] | None] | None) -> None:
+        """Append to ``out`` what ``pipeline.process`` gives for each of ``frames``, in order
+        (and to ``measured`` the pair of each, as Pipeline.process_many says)."""
+        each = self._pipeline.process_each
         batch = _Batch(frames, self)
         n, bad = batch.n, batch.bad.tolist()
         bad.append(n)
@@ -180,13 +182,10 @@ class SteadyRuns:
                 next_bad += 1
             e = self._run_end(batch, s, bad[next_bad])
             if e - s < MIN_RUN:
-                for frame in frames[s:e + 1]:  # the short run and the frame that ends it
-                    result = process(frame)
-                    if result:
-                        out += result
+                each(frames[s:e + 1], out, measured)  # the short run and the frame that ends it
                 s = e + 1
             else:
-                self._steady(batch, s, e, out)
+                self._steady(batch, s, e, out, measured)
                 s = e
 
     def _run_end(self, batch: _Batch, s: int, e: int) -> int:
@@ -214,7 +213,8 @@ class SteadyRuns:
             e = first_pd
         return e
 
-    def _steady(self, batch: _Batch, s: int, e: int, out: list[CanFrame]) -> None:
+    def _steady(self, batch: _Batch, s: int, e: int, out: list[CanFrame],
+                measured: list[tuple[float, float] | None] | None) -> None:
         """Frames s to e − 1, a steady run: their outputs and the pipeline's state after them."""
         pipeline = self._pipeline
         t, value, byte6 = batch.t, batch.value, batch.byte6
@@ -232,6 +232,8 @@ class SteadyRuns:
                 batch.encoded.stamp(pd_a, pd_b), repeat(pipeline.rate_frame_extended),
                 repeat(pipeline.channel), _FALSE, _FALSE, _FALSE)))
             out += produced
+            if measured is not None:
+                measured += zip(batch.p_i[pd_a:pd_b].tolist(), batch.p_d[pd_a:pd_b].tolist())
             status = batch.encoded.status[pd_a:pd_b]
             degraded = int(np.count_nonzero(status))
             k = pd_b - 1
