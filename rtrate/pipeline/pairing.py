@@ -44,18 +44,6 @@ class Pairer:
         """The pairing bound on |t_PD − t_PI|, with its slack (s)."""
         return self._max_skew_s
 
-    @property
-    def held_p_i(self) -> tuple[float, float] | None:
-        """The held PI sample (t s, p_i Pa), or None."""
-        return None if self._p_i_t is None else (self._p_i_t, self._p_i_pa)
-
-    @property
-    def held_theta(self) -> tuple[float, float, float] | None:
-        """The held temperature sample (t s, θ K) and how long it is attached (s), or None."""
-        if self._theta_t is None:
-            return None
-        return self._theta_t, self._theta_k, self._theta_stale_s
-
     def add_p_i(self, t_s: float, p_i_pa: float) -> None:
         """Hold a validated PI sample (Pa) for the PD samples that follow."""
         self._p_i_t = t_s

@@ -16,19 +16,24 @@ A frame k belongs to a steady run starting at s <= k when all of these hold:
            its input in the batch + 1 (mod 16); t_k finite, t_k >= t_(k−1); PD: |t_k − t_j| <=
            max_skew for the latest PI frame j before it; t_k < t_p + stale_quiet for the latest
            PD frame p before it (what OutputClock.note_pair makes quiet)
-    run    t_s >= clock.last_t; t_k < clock.t_limit; frames up to the run's first PD frame
-           t_k < clock.quiet_until; the run's first PI and first PD frames carry the counter
-           their decoders expect; PD frames before the run's first PI frame pair with the
-           pairer's held PI sample
+    run    t_s >= clock.last_t; t_k < clock.t_limit (the next DIAG, or the bound beyond
+           which a frame could be a jump); frames up to the run's first PD frame t_k <
+           clock.quiet_until; the run's first PI and first PD frames carry the counter their
+           decoders expect; no PD frame comes before the run's first PI frame (so each PD
+           frame pairs with a PI frame of its run, the pair _Batch computed)
 
 The batch conditions look at neighbours that may lie before s, in which case the run
 conditions judge the same thing from the pipeline's state; both must hold, so a frame is
 only ever taken as steady when ``process`` would find it so. A run shorter than MIN_RUN
 frames costs more in numpy calls than ``process`` does and goes frame by frame.
 
-Only for configurations with a numpy form of every step: the decoders' SteadyForm, the
-estimator's ``rates_many`` (the isothermal one without lag compensation) and the encoder's
-``encode_valid_many``; :func:`steady_runs` gives None otherwise.
+The numpy work is done once per batch, for every frame as if it were steady (checks,
+values, each PD frame's pair, estimate and payload but for its alive counter); a run then
+only takes its slice: the alive counters of its BRAKE_RATE frames (EncodedBatch.stamp) and
+the state it leaves. Only for configurations with a numpy form of every step: the
+decoders' SteadyForm, the estimator's ``rates_many`` (the isothermal one without lag
+compensation), the encoder's ``encode_valid_many``, and no container temperature input;
+:func:`steady_runs` gives None otherwise, and process_many goes frame by frame.
 """
 
 from __future__ import annotations
