@@ -23,10 +23,11 @@ import math
 
 import numpy as np
 
-from rtrate.estimators.kalman.model import I_SENSOR, ContainerModel
+from rtrate.estimators.kalman.model import I_SENSOR, ContainerModel, Linearisation
 
 _MAX_SUBSTEP_S = 0.00125
 _NOMINAL_DT_S = 0.001
+_REUSE_MAX_DU_PA = 10.0  # |u_m − u_a| up to which a linearisation at u_a is reused (5 σ of p_d)
 _CORR_EIG_FLOOR = 1e-9
 _DIAG_FLOOR = (1.0, 1e-6, 1e-12, 1e-6, 1e-6)
 N = 5
@@ -100,30 +101,48 @@ class ContainerEKF:
                     P[I_SENSOR][j] = P[j][I_SENSOR] = 0.0
 
     # -- predict ------------------------------------------------------------------------
-    def predict(self, dt: float, u0: float, u1: float, du_transient: float = 0.0) -> None:
+    def predict(
+        self, dt: float, u0: float, u1: float, du_transient: float = 0.0,
+        lin_u0: Linearisation | None = None,
+    ) -> None:
         """Propagate x and P over Δt with the input going from u0 to u1.
 
         ``du_transient`` is the part of u1 − u0 that is the container's exponential response
         to a step of dp_b/dt (lagcomp.py) rather than a linear drift; over a single step its
         integral differs from the trapezoid's by D = δu Δt [1/(1 − e^(−βΔt)) − 1/(βΔt) − 1/2],
         and x⁻ gets b D (b = ∂f/∂u).
+
+        ``lin_u0``: the model's linearisation at (x, u0), if the caller has it (the estimator
+        keeps the one of its last estimate); the step then takes f at the mid-point input to
+        first order from it instead of linearising the model again (see _substep).
         """
         if dt <= _MAX_SUBSTEP_S:
-            self._substep(dt, u0, u1, du_transient)
+            self._substep(dt, u0, u1, du_transient, lin_u0)
             return
         n = math.ceil(dt / _NOMINAL_DT_S)
         hs = dt / n
         for i in range(n):
             ua = u0 + (u1 - u0) * i / n
             ub = u0 + (u1 - u0) * (i + 1) / n
-            self._substep(hs, ua, ub, 0.0)
+            self._substep(hs, ua, ub, 0.0, lin_u0 if i == 0 else None)
 
-    def _substep(self, dt: float, ua: float, ub: float, du_transient: float) -> None:
+    def _substep(
+        self, dt: float, ua: float, ub: float, du_transient: float, lin_ua: Linearisation | None
+    ) -> None:
         model = self.model
         p, th, h, ths, thb = self.x
-        # one linearisation at (x, u_m): f, A = ∂f/∂x, b = ∂f/∂u
+        # one linearisation per step, f, A = ∂f/∂x, b = ∂f/∂u, at (x, u_m) or, given one at
+        # (x, u_a) and |u_m − u_a| small, f taken to the mid-point input to first order (A, b
+        # stay those at u_a):  f(x, u_m) ≈ f(x, u_a) + b (u_m − u_a)
         um = 0.5 * (ua + ub)
-        fp, a00, a01, a02, a04, a10, a11, a12, a14, b0, b1, ft, _ = model.linearise(p, th, h, thb, um)
+        if lin_ua is None or abs(um - ua) > _REUSE_MAX_DU_PA:
+            lin_ua = model.linearise(p, th, h, thb, um)
+            to_mid = 0.0
+        else:
+            to_mid = um - ua
+        fp, a00, a01, a02, a04, a10, a11, a12, a14, b0, b1, ft, _ = lin_ua
+        fp += b0 * to_mid
+        ft += b1 * to_mid
         du = ub - ua
         fs = (th - ths) / model.sensor_lag_s
         # dθ_b/dt = (θ_a − θ_b)/τ_b + chamber drive (charging/discharging, set by the caller)

@@ -59,6 +59,7 @@ from rtrate.estimators.kalman.model import (
     I_THETA,
     N_STATE,
     ContainerModel,
+    Linearisation,
     chamber_drive,
 )
 from rtrate.estimators.kalman.params import KalmanConfig
@@ -204,6 +205,7 @@ class KalmanEstimator:
         ekf.chamber_drive = ekf.chamber_drive_gain = 0.0
         self._t = math.nan
         self._u = 0.0
+        self._lin: Linearisation | None = None  # the model at (x, u) of the last estimate
         self._drift_pa_s = 0.0  # quasi-steady du/dt = φ/β, Pa/s
         self._rate_b = 0.0  # the last published dp_b/dt, Pa/s (drives θ_b)
         self._g = 0.0  # mass flow at the last estimate, kg/s
@@ -251,7 +253,7 @@ class KalmanEstimator:
         self._warm_until = m.timestamp_s + (kc.warmup_s if self._cold else 1e-9)
         self._u = u
         self._t_pi_last = m.p_i_timestamp_s if m.p_i_timestamp_s is not None else math.nan
-        lin = self.model.linearise(m.p_i_pa, theta0, self._ln_h_cal, theta_b0, u)
+        lin = self._lin = self.model.linearise(m.p_i_pa, theta0, self._ln_h_cal, theta_b0, u)
         self._g = lin.mass_flow_kg_s
         self._history.restart(m.timestamp_s, lin.rate_pa_s)
         var_rate = self._var_pd * lin.fp_u**2
@@ -283,7 +285,8 @@ class KalmanEstimator:
             ekf.chamber_drive, ekf.chamber_drive_gain = chamber_drive(
                 ekf.x[I_CHAMBER], self._rate_b, m.p_i_pa + u, self._gamma, self._theta_a)
         # the part of Δu beyond the quasi-steady drift φ/β Δt is a transient (lagcomp.py)
-        ekf.predict(dt, u_prev, u, (u - u_prev) - self._drift_pa_s * dt)
+        # (the model linearised at (x, u_prev) is that of the last estimate)
+        ekf.predict(dt, u_prev, u, (u - u_prev) - self._drift_pa_s * dt, self._lin)
         self._t = t
         self._u = u
         frozen: tuple[int, ...] = ()
@@ -299,7 +302,7 @@ class KalmanEstimator:
         x = ekf.x
         theta = x[I_THETA]
         # dp_i/dt, its partial derivatives and dθ/dt at the posterior
-        lin = self.model.linearise(x[I_P], theta, x[I_H], x[I_CHAMBER], u)
+        lin = self._lin = self.model.linearise(x[I_P], theta, x[I_H], x[I_CHAMBER], u)
         rate_i, f_p, f_theta, beta, dtheta = lin.rate_pa_s, lin.fp_p, lin.fp_theta, lin.fp_u, lin.dtheta_k_s
         self._g = lin.mass_flow_kg_s
         self._sigma_rate = ekf.rate_sigma(f_p, f_theta, lin.fp_ln_h, lin.fp_theta_b)

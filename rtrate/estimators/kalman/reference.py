@@ -30,7 +30,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from rtrate.estimators.kalman.core import ContainerEKF, _phis
-from rtrate.estimators.kalman.model import N_STATE, ContainerModel
+from rtrate.estimators.kalman.model import N_STATE, ContainerModel, Linearisation
 
 _MAX_SUBSTEP_S = 0.00125
 _NOMINAL_DT_S = 0.001
@@ -107,7 +107,11 @@ def integrate_mean(core: ContainerEKF, dt: float, ua: float, ub: float, du_trans
 class _NumpyCore(ContainerEKF, ABC):
     """Shared parts: x and P kept as lists (the estimator's interface), numpy inside."""
 
-    def predict(self, dt: float, u0: float, u1: float, du_transient: float = 0.0) -> None:
+    def predict(
+        self, dt: float, u0: float, u1: float, du_transient: float = 0.0,
+        lin_u0: Linearisation | None = None,
+    ) -> None:
+        """As ContainerEKF.predict; ``lin_u0`` is not used (the model is linearised at u_m)."""
         if dt <= _MAX_SUBSTEP_S:
             self._numpy_step(dt, u0, u1, du_transient)
             return
