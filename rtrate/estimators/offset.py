@@ -103,17 +103,18 @@ class PdOffsetEstimator:
             self._ok = False
         self._last_t = t_s
         self._n += 1
-        self._sd += p_d_pa
-        self._sdd += p_d_pa * p_d_pa
-        t_pi = t_s if t_pi_s is None else t_pi_s
-        if t_pi != self._last_t_pi:  # a repeated PI sample adds nothing to the fit
-            self._last_t_pi = t_pi
-            tau = t_pi - self._t0
-            self._n_pi += 1
-            self._st += tau
-            self._stt += tau * tau
-            self._sp += p_i_pa
-            self._stp += tau * p_i_pa
+        if self._ok:  # a window that is no rest any more needs no sums: _close rejects it
+            self._sd += p_d_pa
+            self._sdd += p_d_pa * p_d_pa
+            t_pi = t_s if t_pi_s is None else t_pi_s
+            if t_pi != self._last_t_pi:  # a repeated PI sample adds nothing to the fit
+                self._last_t_pi = t_pi
+                tau = t_pi - self._t0
+                self._n_pi += 1
+                self._st += tau
+                self._stt += tau * tau
+                self._sp += p_i_pa
+                self._stp += tau * p_i_pa
         if t_s - self._t0 < self._window_s:
             return False
         used = self._close(k_per_pa_s)

@@ -252,11 +252,12 @@ class ContainerEKF:
         r0, r1, r2, r3, r4 = P[i]
         inv_s = 1.0 / s
         k0, k1, k2, k3, k4 = r0 * inv_s, r1 * inv_s, r2 * inv_s, r3 * inv_s, r4 * inv_s
-        if frozen:
-            k = [k0, k1, k2, k3, k4]
-            for j in frozen:
-                k[j] = 0.0
-            k0, k1, k2, k3, k4 = k
+        if frozen:  # (five tests instead of a list: 0.3 µs)
+            k0 = 0.0 if 0 in frozen else k0
+            k1 = 0.0 if 1 in frozen else k1
+            k2 = 0.0 if 2 in frozen else k2
+            k3 = 0.0 if 3 in frozen else k3
+            k4 = 0.0 if 4 in frozen else k4
         # x = x⁻ + K ν
         x0, x1, x2, x3, x4 = self.x
         self.x = [x0 + k0 * nu, x1 + k1 * nu, x2 + k2 * nu, x3 + k3 * nu, x4 + k4 * nu]
@@ -371,14 +372,6 @@ class ContainerEKF:
             for j in range(N):
                 P[i][j] *= scale
                 P[j][i] *= scale
-
-    def clamp(self, i: int, lo: float, hi: float) -> None:
-        """Keep x_i within [lo, hi]."""
-        v = self.x[i]
-        if v < lo:
-            self.x[i] = lo
-        elif v > hi:
-            self.x[i] = hi
 
     def rate_sigma(self, j0: float, j1: float, j2: float, j4: float) -> float:
         """√(J P Jᵀ) for J = (j0, j1, j2, 0, j4): the 1 σ of a function of x (no θ_s term)."""

@@ -77,6 +77,7 @@ from rtrate.values import Estimate, Health, Measurement
 
 _SHIFT_ERROR = 0.05  # relative error of the PI-time shift ∫ṗ dt
 _NIS_ALPHA = 0.02  # EMA weight of the normalised innovation squared
+_new_estimate = tuple.__new__  # Estimate from a tuple: 0.18 µs, Estimate(11 args) 0.54 µs (values.py)
 REFERENCE_CORES = ("filterpy-ekf", "filterpy-ukf")
 REFERENCE_EXTRA = "reference"  # the extra of pyproject.toml that brings filterpy
 
@@ -303,9 +304,9 @@ class KalmanEstimator:
         theta = x[I_THETA]
         # dp_i/dt, its partial derivatives and dθ/dt at the posterior
         lin = self._lin = self.model.linearise(x[I_P], theta, x[I_H], x[I_CHAMBER], u)
-        rate_i, f_p, f_theta, beta, dtheta = lin.rate_pa_s, lin.fp_p, lin.fp_theta, lin.fp_u, lin.dtheta_k_s
-        self._g = lin.mass_flow_kg_s
-        self._sigma_rate = ekf.rate_sigma(f_p, f_theta, lin.fp_ln_h, lin.fp_theta_b)
+        # (unpacked by position: a named tuple's fields by name cost 0.04 µs each)
+        rate_i, f_p, f_theta, f_ln_h, f_theta_b, _, _, _, _, beta, _, dtheta, self._g = lin
+        self._sigma_rate = ekf.rate_sigma(f_p, f_theta, f_ln_h, f_theta_b)
         self._history.push(t, rate_i)
         # φ = dr_b/dt − (∂f/∂p_i) r_i − (∂f/∂θ) dθ/dt;  r_b = r_i + du/dt|_k
         phi = self.smoother.slope - f_p * rate_i - f_theta * dtheta
@@ -413,7 +414,7 @@ class KalmanEstimator:
             health = Health.INITIALISING
         else:
             health = Health.DEGRADED if bits & DEGRADING_BITS else Health.OK
-        return Estimate(
+        return _new_estimate(Estimate, (
             t,
             rate,
             p_i + u,  # p_b = p_i + p_d − b
@@ -426,7 +427,7 @@ class KalmanEstimator:
             self.offset.offset_pa,
             math.exp(x[I_H]),
             self._innovation_k,
-        )
+        ))
 
     def _invalid(self, m: Measurement) -> Estimate:
         x = self.ekf.x

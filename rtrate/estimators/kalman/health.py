@@ -112,13 +112,26 @@ class FilterGuard:
 
     def condition(self, ekf: ContainerEKF, steps: int) -> bool:
         """Clamp x and repair P after step ``steps`` (1, 2, ...); False if the filter diverged."""
-        ekf.clamp(I_H, *self._ln_h_range)
-        ekf.clamp(I_CHAMBER, *self._theta_b_range)
-        ekf.cap_variance(I_CHAMBER, self._var_b_max)  # θ_b unobserved for long
-        P = ekf.P
-        if steps % _FLOOR_EVERY == 0 or min(P[0][0], P[1][1], P[2][2], P[3][3], P[4][4]) <= 0.0:
-            ekf.floor_eigenvalues()
+        # (the clamps and cap_variance's test written out: three calls fewer a step)
         x = ekf.x
+        lo, hi = self._ln_h_range
+        v = x[I_H]
+        if v < lo:
+            x[I_H] = lo
+        elif v > hi:
+            x[I_H] = hi
+        lo, hi = self._theta_b_range
+        v = x[I_CHAMBER]
+        if v < lo:
+            x[I_CHAMBER] = lo
+        elif v > hi:
+            x[I_CHAMBER] = hi
+        P = ekf.P
+        if P[I_CHAMBER][I_CHAMBER] > self._var_b_max:
+            ekf.cap_variance(I_CHAMBER, self._var_b_max)  # θ_b unobserved for long
+        if (steps % _FLOOR_EVERY == 0 or P[0][0] <= 0.0 or P[1][1] <= 0.0 or P[2][2] <= 0.0
+                or P[3][3] <= 0.0 or P[4][4] <= 0.0):
+            ekf.floor_eigenvalues()
         lo, hi = _THETA_PLAUSIBLE_K
         return lo < x[I_THETA] < hi and x[I_P] > 0.0 and x[I_SENSOR] > 0.0 and ekf.finite()
 
