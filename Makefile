@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 
-.PHONY: test test-vcan test-systemd bench-vcan demo demo-offline lint bench clean
+.PHONY: test test-vcan test-systemd bench-vcan demo demo-offline lint bench compile uncompile clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -64,6 +64,16 @@ bench: $(STAMP)
 	$(BIN)/python bench/replay_throughput.py
 	$(BIN)/python bench/kalman_step.py
 	$(BIN)/python bench/accuracy.py
+
+# The Kalman estimator's modules as C extensions (mypyc, setup.py COMPILED) beside their
+# sources in this checkout: the same output, a faster step. Needs mypy and a C compiler;
+# `make uncompile` goes back to pure Python (a stale extension would shadow an edited .py).
+compile: $(STAMP)
+	$(BIN)/python -m pip install --quiet mypy
+	RTRATE_COMPILE=1 $(BIN)/python setup.py --quiet build_ext --inplace
+
+uncompile:
+	rm -f rtrate/estimators/*.so rtrate/estimators/kalman/*.so *__mypyc.*.so
 
 clean:
 	rm -rf $(OUT) .pytest_cache .hypothesis

@@ -15,6 +15,9 @@ the rest is other load on the machine). The accuracy of the three on the same da
 (RMS / p99 of |error| in % of peak, 5 ms after switching masked) is printed with it.
 
     .venv/bin/python bench/kalman_step.py [--scenarios paper,abs] [--repeat 7]
+
+It says first whether the estimator's modules are compiled (``make compile``, mypyc) or
+interpreted: the two differ by about 4× in cost, not in output.
 """
 
 from __future__ import annotations
@@ -60,6 +63,14 @@ class _Recorder:
 
     def reset(self) -> None:
         self.inner.reset()
+
+
+def compiled_state() -> str:
+    """Whether the estimator's modules run as mypyc C extensions (``make compile``) or not."""
+    from rtrate.estimators.kalman import core, estimator
+
+    kinds = {Path(m.__file__ or "").suffix for m in (core, estimator)}
+    return "compiled (mypyc)" if kinds == {".so"} else "interpreted" if kinds == {".py"} else "mixed"
 
 
 def measurements(config: Config, result: SimResult) -> list[Measurement]:
@@ -135,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     base = load_config(BUNDLED_CONFIG_PATH)
     labels = {s[0]: s for s in acc_bench.SCENARIOS}
+    print(f"Kalman modules: {compiled_state()}\n")
     print("| scenario | core | µs per PD sample | RMS masked % | p99 masked % |")
     print("|---|---|---|---|---|")
     first = None

@@ -20,6 +20,8 @@ against filterpy's ExtendedKalmanFilter to rounding error.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -31,6 +33,14 @@ _REUSE_MAX_DU_PA = 10.0  # |u_m − u_a| up to which a linearisation at u_a is r
 _CORR_EIG_FLOOR = 1e-9
 _DIAG_FLOOR = (1.0, 1e-6, 1e-12, 1e-6, 1e-6)
 N = 5
+_T = TypeVar("_T")
+
+try:  # read by mypyc only (setup.py, RTRATE_COMPILE=1): an interpreted rtrate needs no mypy
+    from mypy_extensions import mypyc_attr
+except ModuleNotFoundError:
+    def mypyc_attr(*attrs: str, **kwattrs: object) -> Callable[[_T], _T]:
+        """No-op stand-in for mypy_extensions.mypyc_attr."""
+        return lambda cls: cls
 
 
 def _phis(z: float) -> tuple[float, float, float]:
@@ -41,6 +51,7 @@ def _phis(z: float) -> tuple[float, float, float]:
     return em1 / z, (em1 - z) / (z * z), (em1 - z - 0.5 * z * z) / (z * z * z)
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)  # the filterpy cores (reference.py)
 class ContainerEKF:
     """x (5 floats) and P (5×5 list of lists, symmetric) with predict/update/condition."""
 
