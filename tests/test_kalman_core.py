@@ -8,8 +8,10 @@ import math
 import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from rtrate.estimators.kalman.core import ContainerEKF
+from rtrate.estimators.kalman.core import _REUSE_MAX_DU_PA, ContainerEKF
 from rtrate.estimators.kalman.model import N_STATE, ContainerModel
 from rtrate.estimators.kalman.reference import FilterpyEKFCore, transition
 from rtrate.estimators.lagcomp import RateSmoother, lag_compensated_rate, lag_weights
@@ -135,6 +137,32 @@ def test_lean_step_equals_filterpy_extended_kalman_filter() -> None:
         ref.update_scalar(0, 25.0, 1700.0, s)
         np.testing.assert_allclose(lean.x_array(), ref.x_array(), rtol=1e-12)
         np.testing.assert_allclose(lean.p_array(), ref.p_array(), rtol=1e-9, atol=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(mode=st.sampled_from(["ntu", "ambient"]), ua=st.floats(-3e4, 3e4),
+       du=st.floats(-4 * _REUSE_MAX_DU_PA, 4 * _REUSE_MAX_DU_PA), transient=st.floats(-5.0, 5.0))
+def test_a_step_from_the_last_estimates_linearisation_is_the_fresh_step(
+    mode: str, ua: float, du: float, transient: float
+) -> None:
+    """predict() given the model at (x, u_a), as the estimator passes it, against predict()
+    linearising at (x, u_m) itself: for |u_m − u_a| ≤ _REUSE_MAX_DU_PA x⁻ − x within 1 % (f
+    shifted to u_m to first order; the worst case is u crossing zero, where the inflow
+    temperature switches) and P⁻ within 1 % of σ_i σ_j (A and b at u_a); beyond, the step
+    linearises again and is bit for bit the fresh one."""
+    model = _model(mode)
+    fresh, reused = _driven(_core(model)), _driven(_core(model))
+    x0 = fresh.x_array()
+    p, th, ln_h, _, thb = fresh.x
+    fresh.predict(0.001, ua, ua + du, transient)
+    reused.predict(0.001, ua, ua + du, transient, model.linearise(p, th, ln_h, thb, ua))
+    if abs(0.5 * du) > _REUSE_MAX_DU_PA:
+        assert reused.x == fresh.x and reused.P == fresh.P
+        return
+    d_fresh, d_reused = fresh.x_array() - x0, reused.x_array() - x0
+    np.testing.assert_allclose(d_reused, d_fresh, rtol=0.01, atol=1e-9 * float(np.abs(x0).max()))
+    sd = np.sqrt(np.diag(fresh.p_array()))
+    assert np.all(np.abs(reused.p_array() - fresh.p_array()) <= 0.01 * np.outer(sd, sd))
 
 
 def test_without_a_sensor_the_lag_state_is_left_out_exactly() -> None:
