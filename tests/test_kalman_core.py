@@ -140,16 +140,19 @@ def test_lean_step_equals_filterpy_extended_kalman_filter() -> None:
 
 
 @settings(max_examples=300, deadline=None)
-@given(mode=st.sampled_from(["ntu", "ambient"]), ua=st.floats(-3e4, 3e4),
-       du=st.floats(-4 * _REUSE_MAX_DU_PA, 4 * _REUSE_MAX_DU_PA), transient=st.floats(-5.0, 5.0))
+@given(mode=st.sampled_from(["ntu", "ambient"]), ua_q=st.integers(-120_000, 120_000),
+       du_q=st.integers(-160, 160), transient=st.floats(-5.0, 5.0))
 def test_a_step_from_the_last_estimates_linearisation_is_the_fresh_step(
-    mode: str, ua: float, du: float, transient: float
+    mode: str, ua_q: int, du_q: int, transient: float
 ) -> None:
     """predict() given the model at (x, u_a), as the estimator passes it, against predict()
     linearising at (x, u_m) itself: for |u_m − u_a| ≤ _REUSE_MAX_DU_PA x⁻ − x within 1 % (f
     shifted to u_m to first order; the worst case is u crossing zero, where the inflow
     temperature switches) and P⁻ within 1 % of σ_i σ_j (A and b at u_a); beyond, the step
-    linearises again and is bit for bit the fresh one."""
+    linearises again and is bit for bit the fresh one.
+
+    u in steps of 0.25 Pa (p_d is quantised; a flow of 1e-300 kg/s overflows the tube's NTU)."""
+    ua, du = 0.25 * ua_q, 0.25 * du_q
     model = _model(mode)
     fresh, reused = _driven(_core(model)), _driven(_core(model))
     x0 = fresh.x_array()
