@@ -146,6 +146,7 @@ class KalmanEstimator:
         self._guard = FilterGuard(config)
         self._min_p_i = max(config.estimator.isothermal.min_p_i_pa, 1.0)
         self._max_skew_s = config.timing.max_skew_s
+        self._jitter_s = kc.timestamp_jitter_s
         self._k_ambient = self.model.rate_coefficient(self._theta_a)
         tube = dev.tube
         # the same products as model.reynolds and model.rate_coefficient, precomputed
@@ -332,7 +333,8 @@ class KalmanEstimator:
         x = ekf.x
         t_pi = m.p_i_timestamp_s
         r_now = ekf.rate_prior
-        r_var = self._r_pi_base + (r_now * self._kc.timestamp_jitter_s) ** 2
+        # R = σ_pi² + Δ_q²/12 + (ṗ_i σ_t)² + ...
+        r_var = self._r_pi_base + (r_now * self._jitter_s) ** 2
         if t_pi is None:
             shift = 0.0
             r_var += (r_now * self._max_skew_s) ** 2 / 3.0  # unknown skew, uniform ±max
@@ -341,9 +343,11 @@ class KalmanEstimator:
                 return  # the same PI sample again (a PI frame was lost): nothing new
             self._t_pi_last = t_pi
             skew = m.timestamp_s - t_pi
-            shift = self._history.shift_pa(t_pi, m.timestamp_s, r_now)
-            # the shift's own error, and a valve switching within it (rate history kinked)
-            r_var += (_SHIFT_ERROR * shift) ** 2 + (0.5 * (r_now - self._history.last_rate) * skew) ** 2
+            history = self._history
+            shift = history.shift_pa(t_pi, m.timestamp_s, r_now)
+            # + (ε Δp_shift)² + (½ (ṗ_i − ṗ_i,last) skew)²: the shift's own error, and a valve
+            # switching within it (rate history kinked)
+            r_var += (_SHIFT_ERROR * shift) ** 2 + (0.5 * (r_now - history.last_rate) * skew) ** 2
         # ν = z − (x⁻[0] − ∫ṗ dt),  S = P⁻₀₀ + R
         nu = m.p_i_pa - (x[I_P] - shift)
         s = ekf.P[I_P][I_P] + r_var
