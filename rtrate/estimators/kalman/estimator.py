@@ -32,7 +32,8 @@ Why an EKF and not a UKF: the measurements (p_i, θ_s) are linear in x, so the u
 transform gains nothing in the update; with p_d an input the process is smooth over a
 1 ms step except the container's thermal relaxation, which the step integrates exactly,
 so the EKF's linearisation error is small. bench/kalman_step.py runs both on the same
-logs: the same RMS and p99 to ±0.05 % of peak, the UKF at 7–8× the cost.
+logs: the same RMS and p99 to ±0.05 % of peak, the UKF at about 18× the cost
+(interpreted; README.md has the figures).
 """
 
 from __future__ import annotations
