@@ -8,8 +8,9 @@ install reads them from the checkout instead. Everything else is in pyproject.to
 With RTRATE_COMPILE=1 the Kalman estimator's modules (COMPILED) are also compiled with
 mypyc into C extensions (the same source: output bit for bit the same, the step about 4×
 faster; bench/kalman_step.py). That needs mypy and a C compiler at build time, so it is
-opt-in: ``RTRATE_COMPILE=1 pip install --no-build-isolation .`` with mypy installed, or
-``make compile`` for an editable checkout (``make uncompile`` removes the extensions).
+opt-in: ``RTRATE_COMPILE=1 pip install --no-build-isolation .`` (or ``pip wheel``) in an
+environment with setuptools, wheel and mypy, or ``make compile`` for an editable checkout
+(``make uncompile`` removes the extensions). The wheel is then platform-specific.
 Without it rtrate stays pure Python.
 """
 
