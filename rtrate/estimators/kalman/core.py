@@ -29,7 +29,8 @@ from rtrate.estimators.kalman.model import I_SENSOR, ContainerModel, Linearisati
 
 _MAX_SUBSTEP_S = 0.00125
 _NOMINAL_DT_S = 0.001
-_REUSE_MAX_DU_PA = 10.0  # |u_m − u_a| up to which a linearisation at u_a is reused (5 σ of the default p_d noise)
+# |u_m − u_a| up to which a linearisation at u_a is reused (5 σ of the default p_d noise)
+_REUSE_MAX_DU_PA = 10.0
 _CORR_EIG_FLOOR = 1e-9
 _DIAG_FLOOR = (1.0, 1e-6, 1e-12, 1e-6, 1e-6)
 N = 5
