@@ -20,16 +20,28 @@ against filterpy's ExtendedKalmanFilter to rounding error.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
-from rtrate.estimators.kalman.model import I_SENSOR, ContainerModel
+from rtrate.estimators.kalman.model import I_SENSOR, ContainerModel, Linearisation
 
 _MAX_SUBSTEP_S = 0.00125
 _NOMINAL_DT_S = 0.001
+# |u_m − u_a| up to which a linearisation at u_a is reused (5 σ of the default p_d noise)
+_REUSE_MAX_DU_PA = 10.0
 _CORR_EIG_FLOOR = 1e-9
 _DIAG_FLOOR = (1.0, 1e-6, 1e-12, 1e-6, 1e-6)
 N = 5
+_T = TypeVar("_T")
+
+try:  # read by mypyc only (setup.py, RTRATE_COMPILE=1): an interpreted rtrate needs no mypy
+    from mypy_extensions import mypyc_attr
+except ModuleNotFoundError:
+    def mypyc_attr(*attrs: str, **kwattrs: object) -> Callable[[_T], _T]:
+        """No-op stand-in for mypy_extensions.mypyc_attr."""
+        return lambda cls: cls
 
 
 def _phis(z: float) -> tuple[float, float, float]:
@@ -40,6 +52,7 @@ def _phis(z: float) -> tuple[float, float, float]:
     return em1 / z, (em1 - z) / (z * z), (em1 - z - 0.5 * z * z) / (z * z * z)
 
 
+@mypyc_attr(allow_interpreted_subclasses=True)  # the filterpy cores (reference.py)
 class ContainerEKF:
     """x (5 floats) and P (5×5 list of lists, symmetric) with predict/update/condition."""
 
@@ -100,30 +113,48 @@ class ContainerEKF:
                     P[I_SENSOR][j] = P[j][I_SENSOR] = 0.0
 
     # -- predict ------------------------------------------------------------------------
-    def predict(self, dt: float, u0: float, u1: float, du_transient: float = 0.0) -> None:
+    def predict(
+        self, dt: float, u0: float, u1: float, du_transient: float = 0.0,
+        lin_u0: Linearisation | None = None,
+    ) -> None:
         """Propagate x and P over Δt with the input going from u0 to u1.
 
         ``du_transient`` is the part of u1 − u0 that is the container's exponential response
         to a step of dp_b/dt (lagcomp.py) rather than a linear drift; over a single step its
         integral differs from the trapezoid's by D = δu Δt [1/(1 − e^(−βΔt)) − 1/(βΔt) − 1/2],
         and x⁻ gets b D (b = ∂f/∂u).
+
+        ``lin_u0``: the model's linearisation at (x, u0), if the caller has it (the estimator
+        keeps the one of its last estimate); the step then takes f at the mid-point input to
+        first order from it instead of linearising the model again (see _substep).
         """
         if dt <= _MAX_SUBSTEP_S:
-            self._substep(dt, u0, u1, du_transient)
+            self._substep(dt, u0, u1, du_transient, lin_u0)
             return
         n = math.ceil(dt / _NOMINAL_DT_S)
         hs = dt / n
         for i in range(n):
             ua = u0 + (u1 - u0) * i / n
             ub = u0 + (u1 - u0) * (i + 1) / n
-            self._substep(hs, ua, ub, 0.0)
+            self._substep(hs, ua, ub, 0.0, lin_u0 if i == 0 else None)
 
-    def _substep(self, dt: float, ua: float, ub: float, du_transient: float) -> None:
+    def _substep(
+        self, dt: float, ua: float, ub: float, du_transient: float, lin_ua: Linearisation | None
+    ) -> None:
         model = self.model
         p, th, h, ths, thb = self.x
-        # one linearisation at (x, u_m): f, A = ∂f/∂x, b = ∂f/∂u
+        # one linearisation per step, f, A = ∂f/∂x, b = ∂f/∂u, at (x, u_m) or, given one at
+        # (x, u_a) and |u_m − u_a| small, f taken to the mid-point input to first order (A, b
+        # stay those at u_a):  f(x, u_m) ≈ f(x, u_a) + b (u_m − u_a)
         um = 0.5 * (ua + ub)
-        fp, a00, a01, a02, a04, a10, a11, a12, a14, b0, b1, ft, _ = model.linearise(p, th, h, thb, um)
+        if lin_ua is None or abs(um - ua) > _REUSE_MAX_DU_PA:
+            lin_ua = model.linearise(p, th, h, thb, um)
+            to_mid = 0.0
+        else:
+            to_mid = um - ua
+        fp, a00, a01, a02, a04, a10, a11, a12, a14, b0, b1, ft, _ = lin_ua
+        fp += b0 * to_mid
+        ft += b1 * to_mid
         du = ub - ua
         fs = (th - ths) / model.sensor_lag_s
         # dθ_b/dt = (θ_a − θ_b)/τ_b + chamber drive (charging/discharging, set by the caller)
@@ -233,11 +264,12 @@ class ContainerEKF:
         r0, r1, r2, r3, r4 = P[i]
         inv_s = 1.0 / s
         k0, k1, k2, k3, k4 = r0 * inv_s, r1 * inv_s, r2 * inv_s, r3 * inv_s, r4 * inv_s
-        if frozen:
-            k = [k0, k1, k2, k3, k4]
-            for j in frozen:
-                k[j] = 0.0
-            k0, k1, k2, k3, k4 = k
+        if frozen:  # (five tests instead of a list: 0.3 µs)
+            k0 = 0.0 if 0 in frozen else k0
+            k1 = 0.0 if 1 in frozen else k1
+            k2 = 0.0 if 2 in frozen else k2
+            k3 = 0.0 if 3 in frozen else k3
+            k4 = 0.0 if 4 in frozen else k4
         # x = x⁻ + K ν
         x0, x1, x2, x3, x4 = self.x
         self.x = [x0 + k0 * nu, x1 + k1 * nu, x2 + k2 * nu, x3 + k3 * nu, x4 + k4 * nu]
@@ -352,14 +384,6 @@ class ContainerEKF:
             for j in range(N):
                 P[i][j] *= scale
                 P[j][i] *= scale
-
-    def clamp(self, i: int, lo: float, hi: float) -> None:
-        """Keep x_i within [lo, hi]."""
-        v = self.x[i]
-        if v < lo:
-            self.x[i] = lo
-        elif v > hi:
-            self.x[i] = hi
 
     def rate_sigma(self, j0: float, j1: float, j2: float, j4: float) -> float:
         """√(J P Jᵀ) for J = (j0, j1, j2, 0, j4): the 1 σ of a function of x (no θ_s term)."""

@@ -32,7 +32,8 @@ Why an EKF and not a UKF: the measurements (p_i, θ_s) are linear in x, so the u
 transform gains nothing in the update; with p_d an input the process is smooth over a
 1 ms step except the container's thermal relaxation, which the step integrates exactly,
 so the EKF's linearisation error is small. bench/kalman_step.py runs both on the same
-logs: the same RMS and p99 to ±0.05 % of peak, the UKF at 7–8× the cost.
+logs: the same RMS and p99 to ±0.05 % of peak, the UKF at about 18× the cost
+(interpreted; README.md has the figures).
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ from rtrate.estimators.kalman.model import (
     I_THETA,
     N_STATE,
     ContainerModel,
+    Linearisation,
     chamber_drive,
 )
 from rtrate.estimators.kalman.params import KalmanConfig
@@ -76,6 +78,7 @@ from rtrate.values import Estimate, Health, Measurement
 
 _SHIFT_ERROR = 0.05  # relative error of the PI-time shift ∫ṗ dt
 _NIS_ALPHA = 0.02  # EMA weight of the normalised innovation squared
+_new_estimate = tuple.__new__  # Estimate from a tuple: 0.18 µs, Estimate(11 args) 0.54 µs (values.py)
 REFERENCE_CORES = ("filterpy-ekf", "filterpy-ukf")
 REFERENCE_EXTRA = "reference"  # the extra of pyproject.toml that brings filterpy
 
@@ -144,6 +147,7 @@ class KalmanEstimator:
         self._guard = FilterGuard(config)
         self._min_p_i = max(config.estimator.isothermal.min_p_i_pa, 1.0)
         self._max_skew_s = config.timing.max_skew_s
+        self._jitter_s = kc.timestamp_jitter_s
         self._k_ambient = self.model.rate_coefficient(self._theta_a)
         tube = dev.tube
         # the same products as model.reynolds and model.rate_coefficient, precomputed
@@ -204,6 +208,7 @@ class KalmanEstimator:
         ekf.chamber_drive = ekf.chamber_drive_gain = 0.0
         self._t = math.nan
         self._u = 0.0
+        self._lin: Linearisation | None = None  # the model at (x, u) of the last estimate
         self._drift_pa_s = 0.0  # quasi-steady du/dt = φ/β, Pa/s
         self._rate_b = 0.0  # the last published dp_b/dt, Pa/s (drives θ_b)
         self._g = 0.0  # mass flow at the last estimate, kg/s
@@ -251,7 +256,7 @@ class KalmanEstimator:
         self._warm_until = m.timestamp_s + (kc.warmup_s if self._cold else 1e-9)
         self._u = u
         self._t_pi_last = m.p_i_timestamp_s if m.p_i_timestamp_s is not None else math.nan
-        lin = self.model.linearise(m.p_i_pa, theta0, self._ln_h_cal, theta_b0, u)
+        lin = self._lin = self.model.linearise(m.p_i_pa, theta0, self._ln_h_cal, theta_b0, u)
         self._g = lin.mass_flow_kg_s
         self._history.restart(m.timestamp_s, lin.rate_pa_s)
         var_rate = self._var_pd * lin.fp_u**2
@@ -283,7 +288,8 @@ class KalmanEstimator:
             ekf.chamber_drive, ekf.chamber_drive_gain = chamber_drive(
                 ekf.x[I_CHAMBER], self._rate_b, m.p_i_pa + u, self._gamma, self._theta_a)
         # the part of Δu beyond the quasi-steady drift φ/β Δt is a transient (lagcomp.py)
-        ekf.predict(dt, u_prev, u, (u - u_prev) - self._drift_pa_s * dt)
+        # (the model linearised at (x, u_prev) is that of the last estimate)
+        ekf.predict(dt, u_prev, u, (u - u_prev) - self._drift_pa_s * dt, self._lin)
         self._t = t
         self._u = u
         frozen: tuple[int, ...] = ()
@@ -299,10 +305,10 @@ class KalmanEstimator:
         x = ekf.x
         theta = x[I_THETA]
         # dp_i/dt, its partial derivatives and dθ/dt at the posterior
-        lin = self.model.linearise(x[I_P], theta, x[I_H], x[I_CHAMBER], u)
-        rate_i, f_p, f_theta, beta, dtheta = lin.rate_pa_s, lin.fp_p, lin.fp_theta, lin.fp_u, lin.dtheta_k_s
-        self._g = lin.mass_flow_kg_s
-        self._sigma_rate = ekf.rate_sigma(f_p, f_theta, lin.fp_ln_h, lin.fp_theta_b)
+        lin = self._lin = self.model.linearise(x[I_P], theta, x[I_H], x[I_CHAMBER], u)
+        # (unpacked by position: a named tuple's fields by name cost 0.04 µs each)
+        rate_i, f_p, f_theta, f_ln_h, f_theta_b, _, _, _, _, beta, _, dtheta, self._g = lin
+        self._sigma_rate = ekf.rate_sigma(f_p, f_theta, f_ln_h, f_theta_b)
         self._history.push(t, rate_i)
         # φ = dr_b/dt − (∂f/∂p_i) r_i − (∂f/∂θ) dθ/dt;  r_b = r_i + du/dt|_k
         phi = self.smoother.slope - f_p * rate_i - f_theta * dtheta
@@ -328,7 +334,8 @@ class KalmanEstimator:
         x = ekf.x
         t_pi = m.p_i_timestamp_s
         r_now = ekf.rate_prior
-        r_var = self._r_pi_base + (r_now * self._kc.timestamp_jitter_s) ** 2
+        # R = σ_pi² + Δ_q²/12 + (ṗ_i σ_t)² + ...
+        r_var = self._r_pi_base + (r_now * self._jitter_s) ** 2
         if t_pi is None:
             shift = 0.0
             r_var += (r_now * self._max_skew_s) ** 2 / 3.0  # unknown skew, uniform ±max
@@ -337,9 +344,11 @@ class KalmanEstimator:
                 return  # the same PI sample again (a PI frame was lost): nothing new
             self._t_pi_last = t_pi
             skew = m.timestamp_s - t_pi
-            shift = self._history.shift_pa(t_pi, m.timestamp_s, r_now)
-            # the shift's own error, and a valve switching within it (rate history kinked)
-            r_var += (_SHIFT_ERROR * shift) ** 2 + (0.5 * (r_now - self._history.last_rate) * skew) ** 2
+            history = self._history
+            shift = history.shift_pa(t_pi, m.timestamp_s, r_now)
+            # + (ε Δp_shift)² + (½ (ṗ_i − ṗ_i,last) skew)²: the shift's own error, and a valve
+            # switching within it (rate history kinked)
+            r_var += (_SHIFT_ERROR * shift) ** 2 + (0.5 * (r_now - history.last_rate) * skew) ** 2
         # ν = z − (x⁻[0] − ∫ṗ dt),  S = P⁻₀₀ + R
         nu = m.p_i_pa - (x[I_P] - shift)
         s = ekf.P[I_P][I_P] + r_var
@@ -410,7 +419,7 @@ class KalmanEstimator:
             health = Health.INITIALISING
         else:
             health = Health.DEGRADED if bits & DEGRADING_BITS else Health.OK
-        return Estimate(
+        return _new_estimate(Estimate, (
             t,
             rate,
             p_i + u,  # p_b = p_i + p_d − b
@@ -423,7 +432,7 @@ class KalmanEstimator:
             self.offset.offset_pa,
             math.exp(x[I_H]),
             self._innovation_k,
-        )
+        ))
 
     def _invalid(self, m: Measurement) -> Estimate:
         x = self.ekf.x
