@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 
-.PHONY: test test-vcan test-systemd bench-vcan demo demo-offline lint bench compile uncompile clean
+.PHONY: test test-vcan test-systemd test-compiled bench-vcan demo demo-offline lint bench compile uncompile clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -74,6 +74,24 @@ compile: $(STAMP)
 
 uncompile:
 	rm -f rtrate/estimators/*.so rtrate/estimators/kalman/*.so *__mypyc.*.so
+
+# The compiled build gives what the source gives: a Kalman replay of a simulated log, byte
+# for byte, and the estimator, pipeline and replay tests, with the modules compiled; then
+# back to pure Python (CI runs it after make test).
+COMPILED_TESTS := tests/test_kalman.py tests/test_kalman_core.py tests/test_kalman_truth.py \
+	tests/test_pipeline.py tests/test_replay.py tests/test_golden.py tests/test_steady_runs.py
+CMP := $(OUT)/compiled-check
+test-compiled: $(STAMP)
+	@mkdir -p $(CMP)
+	$(MAKE) uncompile
+	$(BIN)/python -m rtrate.cli simulate --scenario abs --seed 2 --output $(CMP)/abs.log --truth $(CMP)/truth.csv
+	$(BIN)/python -m rtrate.cli replay $(CMP)/abs.log --estimator kalman --output $(CMP)/pure.log --csv $(CMP)/pure.csv --quiet
+	$(MAKE) compile
+	$(BIN)/python -c 'import sys, rtrate.estimators.kalman.core as m; sys.exit(None if m.__file__.endswith(".so") else "not compiled: " + m.__file__)'
+	$(BIN)/python -m rtrate.cli replay $(CMP)/abs.log --estimator kalman --output $(CMP)/compiled.log --csv $(CMP)/compiled.csv --quiet
+	status=0; cmp $(CMP)/pure.log $(CMP)/compiled.log && cmp $(CMP)/pure.csv $(CMP)/compiled.csv \
+		&& $(BIN)/python -m pytest -q -p no:cacheprovider $(COMPILED_TESTS) || status=$$?; \
+		$(MAKE) uncompile; exit $$status
 
 clean:
 	rm -rf $(OUT) .pytest_cache .hypothesis
