@@ -88,7 +88,8 @@ class Script:
     def on_received(self, frame: CanFrame) -> None:
         pass
 
-    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause) -> None:
+    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause,
+                  measured: object) -> None:
         if self.systemd is not None:  # read as systemd does, before the socket queue fills
             self.messages.extend(self.systemd.drain())
         while self.cues and self.clock.t >= self.cues[0][0]:
@@ -319,7 +320,7 @@ def test_a_background_reload_keeps_the_output_going_while_the_new_pipeline_is_bu
             pass
 
         def on_output(self, pipeline: Pipeline, frame: CanFrame, sent_ok: bool,
-                      cause: Cause) -> None:
+                      cause: Cause, measured: object) -> None:
             if sent_ok and frame.arbitration_id == RATE_ID:
                 sent.append(time.monotonic())
 

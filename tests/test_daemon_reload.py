@@ -96,7 +96,8 @@ class _RateTimes:
     def on_received(self, frame: CanFrame) -> None:
         pass
 
-    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause) -> None:
+    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause,
+                  measured: object) -> None:
         if sent and frame.arbitration_id == RATE_ID:
             self.sent.append(time.monotonic())
 

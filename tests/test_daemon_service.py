@@ -9,7 +9,7 @@ import can
 import pytest
 
 from rtrate.daemon.runtime import Cause, LoopTiming
-from rtrate.daemon.service import Service
+from rtrate.daemon.service import MAX_BATCH, Service
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame, RateStatus
 from tests.support.fakes import RATE_ID, START, FakeClock, Medium, Tap, fill, make_config, run_until
@@ -279,6 +279,44 @@ def test_a_backlog_is_shed_and_the_output_goes_on_invalid_not_initialising(tmp_p
     fresh = [s for t, s in _sent_rate(service, medium, after=now) if t < T0 + 0.5]
     assert fresh.count(RateStatus.VALID) >= 40  # served again once caught up
     assert service.stats.tx_late > 0  # the processed part of the backlog was too old to send
+
+
+def test_behind_the_bus_the_queued_frames_go_through_process_many_with_replays_output(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the loop stalls three times (20, 45 and 70 ms) while valid pairs flow, with a 30 ms
+    # outage of both sensors between: each time it reads the queued frames in batches of
+    # up to MAX_BATCH through Pipeline.process_many; what it produces (sent or withheld as
+    # late), and the pair each BRAKE_RATE frame reports to the tap, are replay's
+    config, clock, medium, tap, service = _scripted(tmp_path)
+    frames = stream(0.6, fill, lambda t: 1.0, skip=lambda t: 0.25 <= t < 0.28)
+    medium.deliver(frames, delay_s=0.0002)
+    batches: list[int] = []
+    many = Pipeline.process_many
+
+    def counted(self: Pipeline, batch, measured=None):  # type: ignore[no-untyped-def]
+        batches.append(len(batch))
+        return many(self, batch, measured)
+
+    monkeypatch.setattr(Pipeline, "process_many", counted)
+    service.start()
+    for run_to, stall_to in ((0.1, 0.12), (0.2, 0.245), (0.35, 0.42)):
+        run_until(service, clock, T0 + run_to)
+        clock.set_time(T0 + stall_to)
+    run_until(service, clock, T0 + 0.62)
+    assert [(f.timestamp_s, f.data) for f in tap.received] == [
+        (f.timestamp_s, f.data) for f in frames if f.timestamp_s <= T0 + 0.6]
+    assert max(batches) == MAX_BATCH and sum(b for b in batches if b > 1) > 150
+    # (the DIAG pages differ where they count what the loop withheld as late: replay knows
+    # nothing of that)
+    pipeline = Pipeline(config)
+    expected = [(f, None) for f in pipeline.start(START)]
+    for frame in tap.received:
+        expected += [(f, pipeline.measured_of(f)) for f in pipeline.process(frame)]
+    got = [(f, m) for (f, _, c, _), m in zip(tap.outputs, tap.measured) if c is not Cause.STOP]
+    want = [x for x in expected if x[0].arbitration_id == RATE_ID]
+    assert [x for x in got if x[0].arbitration_id == RATE_ID][:len(want)] == want
+    assert sum(m is not None for _, m in expected) > 400
+    assert service.stats.tx_late > 0  # the stalls' estimates were too old to send
 
 
 def test_keepalives_keep_their_period_idle_and_under_a_flood_of_error_frames(

@@ -40,7 +40,7 @@ from rtrate.daemon.signals import Control, installed
 from rtrate.errors import RtrateError
 from rtrate.logs.files import CandumpWriter
 from rtrate.logs.pycan import message_from_frame
-from rtrate.pipeline.pipeline import Pipeline
+from rtrate.pipeline.pipeline import Measured, Pipeline
 from rtrate.replay import CSV_HEADER
 from rtrate.values import CanFrame, RateStatus
 
@@ -81,12 +81,13 @@ class Recorder:
         """Keep a received frame."""
         self.received.append(frame)
 
-    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause) -> None:
+    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause,
+                  measured: Measured | None) -> None:
         """Keep an output frame, its CSV row, and the frame-to-output latency."""
         self.outputs.append((frame, sent, cause))
         if frame.arbitration_id == pipeline.rate_frame_id and cause is not Cause.STOP:
-            self.csv_rows.append(pipeline.csv_row(frame, pipeline.measured_of(frame)))
-            if cause is Cause.FRAME and frame is pipeline.last_data_frame:
+            self.csv_rows.append(pipeline.csv_row(frame, measured))
+            if cause is Cause.FRAME and measured is not None:
                 self.latency_s.append(time.time() - frame.timestamp_s)
 
 

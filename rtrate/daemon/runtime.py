@@ -8,7 +8,7 @@ from enum import Enum
 from typing import Protocol
 
 from rtrate.daemon.bus import SensorId
-from rtrate.pipeline.pipeline import Pipeline
+from rtrate.pipeline.pipeline import Measured, Pipeline
 from rtrate.values import CanFrame
 
 
@@ -60,8 +60,10 @@ class Tap(Protocol):
         """A frame passed the receive filter."""
         ...
 
-    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause) -> None:
-        """The pipeline produced ``frame``; ``sent`` is False when it was dropped."""
+    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause,
+                  measured: Measured | None) -> None:
+        """The pipeline produced ``frame``; ``sent`` is False when it was dropped; ``measured``
+        is the (p_i, p_d) in Pa of the pair a BRAKE_RATE frame was published for, else None."""
         ...
 
 

@@ -5,6 +5,10 @@ next deadline is due: the pipeline's next periodic frame (keep-alive, RTRATE_DIA
 plus the hold-back below, the watchdog ping, the STATUS= line, at most
 ``LoopTiming.max_wait_s``. A queued frame is read at once, so the loop works through what
 is queued before it sleeps again, and it ticks only when a whole wait passed without one.
+A frame read more than DRAIN_AGE_S after its kernel stamp waited behind others: the loop
+then reads what is queued after it too (up to MAX_BATCH frames, up to an error frame) and
+gives them to ``Pipeline.process_many`` at once, which gives the outputs ``process`` gives
+frame by frame (numpy through steady stretches), without the loop's work per frame.
 
 Real time when behind. A sensor frame older than ``timing.shed_after_s`` (100 ms) when read is
 shed: counted, not processed, and the pipeline's clock is only advanced to it, so a
@@ -56,10 +60,15 @@ from rtrate.daemon.sdnotify import SdNotifier
 from rtrate.daemon.signals import Control
 from rtrate.daemon.state import Backoff, DaemonStats, ErrorBudget, LogThrottle, status_line
 from rtrate.errors import BusError, ConfigError, DbcError, RtrateError
-from rtrate.pipeline.pipeline import Pipeline
+from rtrate.pipeline.pipeline import Measured, Pipeline
 from rtrate.values import CanFrame, RateStatus
 
 log = logging.getLogger("rtrate.daemon")
+
+# A frame read this long after its kernel stamp waited behind others: the loop is behind, and
+# it takes what is queued after it too, up to MAX_BATCH frames, through one process_many
+DRAIN_AGE_S = 0.001
+MAX_BATCH = 64
 
 
 class Service:
@@ -208,10 +217,14 @@ class Service:
         if frame is None:
             self._tick()
         else:
-            if frame.timestamp_s < self.clock.time() - self.config.timing.shed_after_s:
+            now = self.clock.time()
+            if frame.timestamp_s < now - self.config.timing.shed_after_s:
                 frame = self._shed(bus, frame)
             if frame is not None:
-                self._on_frame(frame)
+                if now - frame.timestamp_s > DRAIN_AGE_S and not frame.is_error_frame:
+                    self._on_frames(bus, frame)  # behind: what is queued, at once
+                else:
+                    self._on_frame(frame)
         if bus.kernel_drops != self._kernel_drops_seen:
             self._on_kernel_drops(bus.kernel_drops)
         if bus.healthy and not self._backoff.at_initial and self._bus is bus:
@@ -288,6 +301,37 @@ class Service:
         if frame.is_error_frame:
             self._on_error_frame(frame)
 
+    def _on_frames(self, bus: LiveBus, first: CanFrame) -> None:
+        """Behind the bus: ``first`` and the frames queued after it, up to MAX_BATCH (and up
+        to an error frame), through Pipeline.process_many at once; the same outputs as one
+        by one (numpy through steady stretches), with the loop's work per frame left out."""
+        frames = [first]
+        fault: BusFault | None = None
+        try:
+            while len(frames) < MAX_BATCH:
+                frame = bus.recv_queued()
+                if frame is None:
+                    break
+                frames.append(frame)
+                if frame.is_error_frame:
+                    break
+        except BusFault as err:  # handled once what was read is processed
+            fault = err
+        self.stats.rx_frames += len(frames)
+        tap = self._tap
+        if tap is not None:
+            for frame in frames:
+                tap.on_received(frame)
+        last = frames[-1]
+        self._ref_t = last.timestamp_s
+        measured: list[Measured | None] = []
+        out = self._pipeline_call(lambda p: p.process_many(frames, measured))
+        self._emit(out, Cause.FRAME, measured if len(measured) == len(out) else None)
+        if last.is_error_frame:
+            self._on_error_frame(last)
+        if fault is not None:
+            self._on_fault(fault)
+
     def _tick(self) -> None:
         now = self.clock.time() - self.hold_back_s
         ref = self._ref_t
@@ -327,17 +371,22 @@ class Service:
             return self.pipeline.start(now)
 
     # -- transmit path ------------------------------------------------------------------
-    def _emit(self, frames: list[CanFrame], cause: Cause) -> None:
+    def _emit(self, frames: list[CanFrame], cause: Cause,
+              measured: list[Measured | None] | None = None) -> None:
+        """Send ``frames`` (unless late); ``measured``: each one's pair for the tap (else the
+        pipeline's :meth:`~Pipeline.measured_of`, right for frames of one received frame)."""
         if not frames:
             return
         pipeline = self.pipeline
         rate_id = pipeline.rate_frame_id
         now = self.clock.time()
         stale_s = self.config.timing.stale_timeout_s
-        for frame in frames:
+        for index, frame in enumerate(frames):
             age = now - frame.timestamp_s
             if age > stale_s and pipeline.carries_estimate(frame):
-                self._on_late(frame, age, cause)  # never an old input published as valid
+                # never an old input published as valid
+                self._on_late(frame, age, cause, pipeline.measured_of(frame)
+                              if measured is None else measured[index])
                 continue
             sent = False
             bus = self._bus
@@ -358,16 +407,18 @@ class Service:
             if frame.arbitration_id == rate_id:
                 self.last_rate_frame = frame
             if self._tap is not None:
-                self._tap.on_output(pipeline, frame, sent, cause)
+                self._tap.on_output(pipeline, frame, sent, cause, pipeline.measured_of(frame)
+                                    if measured is None else measured[index])
 
-    def _on_late(self, frame: CanFrame, age_s: float, cause: Cause) -> None:
+    def _on_late(self, frame: CanFrame, age_s: float, cause: Cause,
+                 measured: Measured | None = None) -> None:
         self.stats.tx_late += 1
         self.pipeline.note_tx_late()
         self._throttle.log("late", self.clock.monotonic(), logging.WARNING,
                            "frame 0x%X not sent: %.1f ms old when due (the loop fell behind); "
                            "%d late so far", frame.arbitration_id, age_s * 1e3, self.stats.tx_late)
         if self._tap is not None:
-            self._tap.on_output(self.pipeline, frame, False, cause)
+            self._tap.on_output(self.pipeline, frame, False, cause, measured)
 
     # -- faults -------------------------------------------------------------------------
     def _on_error_frame(self, frame: CanFrame) -> None:

@@ -181,12 +181,15 @@ class Tap:
         self.clock = clock
         self.received: list[CanFrame] = []
         self.outputs: list[tuple[CanFrame, bool, Cause, float]] = []
+        self.measured: list[object] = []  # the pair of each output, as on_output got it
 
     def on_received(self, frame: CanFrame) -> None:
         self.received.append(frame)
 
-    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause) -> None:
+    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause,
+                  measured: object) -> None:
         self.outputs.append((frame, sent, cause, self.clock.time() if self.clock else 0.0))
+        self.measured.append(measured)
 
     def frames(self, *causes: Cause) -> list[CanFrame]:
         return [f for f, _, c, _ in self.outputs if not causes or c in causes]

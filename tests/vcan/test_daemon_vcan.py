@@ -41,7 +41,8 @@ class Recorder:
     def on_received(self, frame: CanFrame) -> None:
         self.received.append(frame)
 
-    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause) -> None:
+    def on_output(self, pipeline: Pipeline, frame: CanFrame, sent: bool, cause: Cause,
+                  measured: object) -> None:
         self.outputs.append((frame, sent, cause))
 
 
