@@ -73,7 +73,7 @@ compile: $(STAMP)
 	RTRATE_COMPILE=1 $(BIN)/python setup.py --quiet build_ext --inplace
 
 uncompile:
-	rm -f rtrate/estimators/*.so rtrate/estimators/kalman/*.so *__mypyc.*.so
+	rm -f rtrate/estimators/*.so rtrate/estimators/kalman/*.so rtrate/*__mypyc.*.so *__mypyc.*.so
 
 # The compiled build gives what the source gives: a Kalman replay of a simulated log, byte
 # for byte, and the estimator, pipeline and replay tests, with the modules compiled; then

@@ -44,7 +44,10 @@ def compiled_extensions() -> list[Any]:
     except ModuleNotFoundError:
         raise SystemExit("setup.py: RTRATE_COMPILE=1 needs mypy (mypyc) installed in the build "
                          "environment: pip install mypy, then pip install --no-build-isolation") from None
-    return mypycify([str(ROOT / m) for m in COMPILED], opt_level="3")
+    # group_name: the shared runtime module goes into the package (rtrate/_estimators__mypyc),
+    # where an editable install finds it too, not beside setup.py
+    return mypycify([str(ROOT / m) for m in COMPILED], opt_level="3",
+                    group_name="rtrate._estimators")
 
 
 class BuildPyWithDefaults(build_py):

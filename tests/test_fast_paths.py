@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -122,3 +123,49 @@ def test_compiled_brake_rate_encoder_equals_the_general_path(
             got = None
         assert got == expected, (rate, pressure, status, temperature)
         assert compiled._e2e.next_counter == general._e2e.next_counter
+
+
+markers_and_estimates = st.lists(st.one_of(
+    st.sampled_from([RateStatus.INITIALISING, RateStatus.INVALID_INPUT, RateStatus.NOT_AVAILABLE]),
+    st.tuples(st.floats(-1e5, 1e5), st.floats(-100.0, 2000.0),
+              st.sampled_from([RateStatus.VALID, RateStatus.DEGRADED]), st.just(20.0)),
+), max_size=60)
+
+
+@PROPERTY
+@given(markers_and_estimates, st.booleans())
+def test_keepalive_markers_from_the_table_equal_encoding_them(
+        items: list[RateStatus | tuple[float, float, RateStatus, float]], e2e: bool) -> None:
+    """encode_marker (payloads kept per status and alive counter) against encode, with
+    estimates between them moving the counter on."""
+    tabled = BrakeRateEncoder(compile_message(DB, "BRAKE_RATE"), 0xFF53, e2e, counter_start=3)
+    plain = BrakeRateEncoder(compile_message(DB, "BRAKE_RATE"), 0xFF53, e2e, counter_start=3)
+    for _ in range(2):  # the second time round from the table
+        for item in items:
+            if isinstance(item, tuple):
+                assert tabled.encode_valid(*item) == plain.encode_valid(*item)
+            else:
+                assert tabled.encode_marker(item) == plain.encode(None, None, item, None)
+            assert tabled._e2e.next_counter == plain._e2e.next_counter
+
+
+@PROPERTY
+@given(st.lists(st.tuples(st.floats(-4e4, 4e4), st.floats(-100.0, 1400.0), st.booleans()),
+                min_size=1, max_size=50),
+       st.one_of(st.just(20.0), st.floats(-300.0, 400.0)), st.integers(0, 15))
+def test_many_brake_rate_payloads_at_once_equal_encode_valid_one_by_one(
+        estimates_: list[tuple[float, float, bool]], temperature_c: float, counter: int) -> None:
+    """encode_valid_many (numpy, rtrate.pipeline.runs) against encode_valid in order,
+    saturated values included: the payloads, the statuses sent, the alive counter after."""
+    many = BrakeRateEncoder(compile_message(DB, "BRAKE_RATE"), 0xFF53, True, counter)
+    one = BrakeRateEncoder(compile_message(DB, "BRAKE_RATE"), 0xFF53, True, counter)
+    assert many.encode_valid_many is not None
+    rates, pressures, degraded = (np.array(column) for column in zip(*estimates_))
+    batch = many.encode_valid_many(rates, pressures, degraded, temperature_c)
+    cut = len(estimates_) // 2  # stamped in two runs, as a batch's runs are
+    payloads = batch.stamp(0, cut) + batch.stamp(cut, len(estimates_))
+    expected = [one.encode_valid(r, p, RateStatus.DEGRADED if d else RateStatus.VALID,
+                                 temperature_c) for r, p, d in estimates_]
+    assert payloads == [data for data, _ in expected]
+    assert batch.status.tolist() == [int(status) for _, status in expected]
+    assert many._e2e.next_counter == one._e2e.next_counter

@@ -54,7 +54,8 @@ class BrakeRateEncoder:
     """Encodes BRAKE_RATE: rate in kPa/s, pressure in kPa, temperature in °C (see module doc)."""
 
     __slots__ = (
-        "_e2e", "_pressure", "_pressure_markers", "_rate", "_rate_markers", "_status", "_temp_na",
+        "_e2e", "_markers", "_pressure", "_pressure_markers", "_rate", "_rate_markers", "_status",
+        "_temp_na",
         "_temperature", "_value_mask", "encode_valid", "encode_valid_many", "layout",
     )
 
@@ -90,6 +91,7 @@ class BrakeRateEncoder:
         self._e2e = E2EStamp(layout, "RATE", data_id, e2e_enabled, counter_start)
         self.layout = layout
         self.encode_valid_many = None  # _compile_valid sets it for the matrix's layout
+        self._markers: dict[tuple[RateStatus, int], bytes] = {}  # encode_marker's payloads
         self.encode_valid = self._compile_valid()
 
     def encode(
@@ -101,6 +103,19 @@ class BrakeRateEncoder:
     ) -> bytes:
         """Payload of one BRAKE_RATE frame (advances the alive counter)."""
         return self.encode_checked(rate_kpa_s, pressure_kpa, status, temperature_c)[0]
+
+    def encode_marker(self, status: RateStatus) -> bytes:
+        """:meth:`encode` of no estimate with ``status`` (NOT_AVAILABLE, INITIALISING or
+        INVALID_INPUT: a keep-alive's markers), from the payloads made so far: there is one
+        per status and alive counter, and a keep-alive goes out every 10 ms."""
+        stamp = self._e2e
+        key = (status, stamp.next_counter)
+        data = self._markers.get(key)
+        if data is None:
+            data = self._markers[key] = self.encode(None, None, status, None)
+        elif stamp.enabled:
+            stamp.next_counter = (key[1] + 1) & 0x0F
+        return data
 
     def encode_checked(
         self,
@@ -301,6 +316,8 @@ class EncodedBatch:
 
 def _rate_status(status: RateStatus) -> RateStatus:
     """``status`` as a RateStatus; ValueError naming the allowed values otherwise."""
+    if status.__class__ is RateStatus:  # the usual case: RateStatus(status) costs 1.5 µs
+        return status
     try:
         return RateStatus(status)
     except ValueError:

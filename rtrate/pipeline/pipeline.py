@@ -485,10 +485,11 @@ class Pipeline:
 
     def _marker_frame(self, t_s: float, status: RateStatus) -> CanFrame:
         """A BRAKE_RATE frame with no estimate: the markers of ``status``."""
-        data = self.rate_encoder.encode(None, None, status, None)
+        data = self.rate_encoder.encode_marker(status)
         self._last_status = status
         self._status_counts[status] += 1
-        return CanFrame(t_s, self._rate_id, data, self._rate_ext, self._channel)
+        return _new_tuple(CanFrame, (t_s, self._rate_id, data, self._rate_ext, self._channel,
+                                     False, False, False))
 
     def _diag_frames(self, t_s: float, inputs_stale: bool) -> list[CanFrame]:
         """The RTRATE_DIAG pages at ``t_s``; ``inputs_stale``: no pair since start or reset."""
