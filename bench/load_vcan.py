@@ -22,8 +22,10 @@ Printed per program, over the frames after the warm-up:
 * latency from the PD frame's kernel stamp to its answer's: answers are matched to PD
   frames in order, each to the earliest unanswered PD frame stamped before it -- exact while
   every PD frame is answered before the next one arrives, an overestimate otherwise;
-* for rtrate also its idle CPU (``--idle-s`` with no traffic: keep-alives and DIAG only) and
-  what its stop line counts as behind: kernel receive-queue drops, shed frames, late frames.
+* for rtrate also its idle CPU (``--idle-s`` with no traffic: keep-alives and DIAG only),
+  beside the idle floor's (the same frames from the least Python: a wake-up every 10 ms, one
+  keep-alive, five DIAG frames every tenth wake-up), and what its stop line counts as
+  behind: kernel receive-queue drops, shed frames, late frames.
 
 Then the ratios and the goals of the live path: no more unanswered PD frames than the floor,
 CPU per sensor frame <= 1.5x the floor's, p99 latency <= 3x the floor's, idle CPU <= 3 %.
@@ -38,6 +40,7 @@ import contextlib
 import json
 import math
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -143,6 +146,36 @@ def run_floor(channel: str) -> int:
         can_id, dlc, data = unpack(raw)
         if can_id == pd_key:
             send(pack(echo_id, dlc, data))
+
+
+def run_idle_floor(channel: str, seconds: float) -> int:
+    """The idle floor: what the daemon sends without traffic, with the least Python -- a wake
+    every 10 ms (poll until the deadline), one keep-alive, and five DIAG frames every tenth
+    wake; prints its CPU as a percentage of one CPU."""
+    sock = open_raw(channel, [])
+    poll = select.poll()
+    poll.register(sock.fileno(), select.POLLIN)
+    frame = CAN_FRAME.pack(RATE_ID | CAN_EFF_FLAG, 8, bytes(8))
+    send, monotonic = sock.send, time.monotonic
+    start_cpu, start = process_cpu_s(os.getpid()), monotonic()
+    due, wakes = start, 0
+    while monotonic() - start < seconds:
+        due += 0.010
+        poll.poll(max(0.0, due - monotonic()) * 1e3)
+        for _ in range(6 if wakes % 10 == 9 else 1):
+            send(frame, socket.MSG_DONTWAIT)
+        wakes += 1
+    cpu_s = process_cpu_s(os.getpid()) - start_cpu
+    print(f"idle-floor {100.0 * cpu_s / (monotonic() - start):.3f}", flush=True)
+    return 0
+
+
+def idle_floor_percent(channel: str, seconds: float) -> float:
+    """:func:`run_idle_floor` in a process of its own (``--idle-floor``)."""
+    out = subprocess.run([sys.executable, __file__, "--idle-floor", "--channel", channel,
+                          "--idle-s", repr(seconds)], check=True, capture_output=True,
+                         text=True, timeout=seconds + 60).stdout
+    return float(out.split()[-1])
 
 
 class FloorProcess:
@@ -269,9 +302,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--config", type=Path, default=BUNDLED_CONFIG)
     parser.add_argument("--json", type=Path, metavar="FILE", help="also write the figures as JSON")
     parser.add_argument("--floor", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--idle-floor", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.floor:
         return run_floor(args.channel)
+    if args.idle_floor:
+        return run_idle_floor(args.channel, args.idle_s)
 
     from rtrate.config.model import load_config
 
@@ -282,7 +318,7 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"{total_s:g} s ({args.warmup_s:g} s warm-up); rtrate estimator {args.estimator}",
           flush=True)
     results: list[Result] = []
-    idle_pct = math.nan
+    idle_pct = idle_floor = math.nan
     with tempfile.TemporaryDirectory(prefix="rtrate-load-") as tmp_dir:
         tmp = Path(tmp_dir)
         scale = max(1.0, 1000.0 / rate)  # pairing and staleness as at 1 kHz
@@ -299,6 +335,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         finally:
             floor.stop()
         results.append(evaluate("floor", frames, ECHO_ID, args.warmup_s, cpu, seconds))
+        idle_floor = idle_floor_percent(channel, args.idle_s)
 
         daemon = DaemonProcess(config, channel)
         try:
@@ -325,12 +362,15 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{r.unanswered} of {r.pd_frames} | {r.p(50):.0f} / {r.p(99):.0f} / "
               f"{max(r.latencies_us, default=math.nan):.0f} |")
     floor_r, rt = results
-    print(f"\nrtrate idle (no traffic, {args.idle_s:g} s): {idle_pct:.1f} % of one CPU; behind: "
+    print(f"\nrtrate idle (no traffic, {args.idle_s:g} s): {idle_pct:.1f} % of one CPU (the idle "
+          f"floor, a keep-alive every 10 ms and DIAG every 100 ms from the least Python: "
+          f"{idle_floor:.1f} %); behind: "
           f"kernel drops {rt.behind['kernel_drops']}, shed {rt.behind['shed']}, "
           f"late {rt.behind['late']}")
     ratios = {
         "cpu_per_frame_ratio": rt.cpu_us_per_frame / floor_r.cpu_us_per_frame,
         "p99_ratio": rt.p(99) / floor_r.p(99),
+        "idle_ratio": idle_pct / idle_floor if idle_floor > 0 else math.nan,
     }
     goals = {
         "unanswered_not_above_floor": rt.unanswered <= floor_r.unanswered,
@@ -352,7 +392,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "cpu_percent": r.cpu_percent, "unanswered": r.unanswered,
                          "pd_frames": r.pd_frames, "p50_us": r.p(50), "p99_us": r.p(99),
                          "behind": r.behind} for r in results],
-            "idle_cpu_percent": idle_pct, "ratios": ratios, "goals": goals}, indent=2))
+            "idle_cpu_percent": idle_pct, "idle_floor_cpu_percent": idle_floor,
+            "ratios": ratios, "goals": goals}, indent=2))
     return 0
 
 
