@@ -117,6 +117,13 @@ def test_kernel_filters_drop_other_ids(make_bus: Any) -> None:
 def test_receive_timestamps_are_kernel_timestamps(make_bus: Any) -> None:
     tx = make_bus()
     rx = make_bus()
+    # The kernel stamps received frames only once some socket asked for stamps, and it turns
+    # that on from a work queue (net_enable_timestamp): a frame that arrives before then is
+    # stamped when it is read. rx may be the first such socket of a fresh VM, so one frame
+    # goes through first, and the measured one is sent after the work queue had its turn.
+    tx.send(can.Message(arbitration_id=0x101, data=b"\x00", is_extended_id=False))
+    assert rx.recv(timeout=RECV_TIMEOUT) is not None
+    time.sleep(0.2)
     before = time.time()
     tx.send(can.Message(arbitration_id=0x100, data=b"\x55", is_extended_id=False))
     after_send = time.time()
