@@ -118,14 +118,20 @@ class _ClockResets:
         if last_s != _BEFORE_ANY and np.all(t >= before) and np.all(t - before <= jump_s):
             return float(t[-1])
         for frame in frames:
-            t_s = frame[0]
-            if t_s >= last_s:
-                if t_s - last_s > jump_s:
-                    self.note(t_s, last_s, frame, batch)
-                last_s = t_s
-            elif t_s < last_s - skew_s:
+            last_s = self.follow(frame, last_s, jump_s, skew_s, batch)
+        return last_s
+
+    def follow(self, frame: CanFrame, last_s: float, jump_s: float, skew_s: float,
+               batch: Batch) -> float:
+        """:meth:`note` ``frame`` if it restarts the clock; the last timestamp after it."""
+        t_s = frame[0]
+        if t_s >= last_s:  # the clock's restart rule (rtrate.pipeline.clock)
+            if t_s - last_s > jump_s:
                 self.note(t_s, last_s, frame, batch)
-                last_s = t_s
+            return t_s
+        if t_s < last_s - skew_s:
+            self.note(t_s, last_s, frame, batch)
+            return t_s
         return last_s
 
     def note(self, t_s: float, last_s: float, frame: CanFrame, batch: Batch) -> None:
@@ -324,14 +330,7 @@ def replay(
                         continue
                     for item in batch.items:
                         if item.__class__ is CanFrame:
-                            t = item[0]
-                            if t >= last:  # the clock's restart rule (rtrate.pipeline.clock)
-                                if t - last > jump_s:
-                                    resets.note(t, last, item, batch)
-                                last = t
-                            elif t < last - skew_s:
-                                resets.note(t, last, item, batch)
-                                last = t
+                            last = resets.follow(item, last, jump_s, skew_s, batch)
                             out = process(item)
                             if out:
                                 add(out, None if measured_of is None else

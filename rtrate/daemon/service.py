@@ -381,12 +381,14 @@ class Service:
         rate_id = pipeline.rate_frame_id
         now = self.clock.time()
         stale_s = self.config.timing.stale_timeout_s
+        tap = self._tap
+        pair: Measured | None = None
         for index, frame in enumerate(frames):
+            if tap is not None:
+                pair = pipeline.measured_of(frame) if measured is None else measured[index]
             age = now - frame.timestamp_s
             if age > stale_s and pipeline.carries_estimate(frame):
-                # never an old input published as valid
-                self._on_late(frame, age, cause, pipeline.measured_of(frame)
-                              if measured is None else measured[index])
+                self._on_late(frame, age, cause, pair)  # never an old input published as valid
                 continue
             sent = False
             bus = self._bus
@@ -406,9 +408,8 @@ class Service:
                 pipeline.note_tx_dropped()
             if frame.arbitration_id == rate_id:
                 self.last_rate_frame = frame
-            if self._tap is not None:
-                self._tap.on_output(pipeline, frame, sent, cause, pipeline.measured_of(frame)
-                                    if measured is None else measured[index])
+            if tap is not None:
+                tap.on_output(pipeline, frame, sent, cause, pair)
 
     def _on_late(self, frame: CanFrame, age_s: float, cause: Cause,
                  measured: Measured | None = None) -> None:

@@ -139,7 +139,6 @@ class Pipeline:
         self._pair_values: MeasurementValues | None = None
         self._estimate_values: EstimateValues | Estimate | None = None
         self.last_data_frame: CanFrame | None = None  # the BRAKE_RATE frame of the last pair
-        self._rate_layout = rate_layout
         self._rate_status = rate_layout.signal("RATE_Status")
         self._described = tuple(rate_layout.signal(name) for name in
                                 ("RATE_DpDt", "RATE_Pressure", "RATE_Temperature"))
