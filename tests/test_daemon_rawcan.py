@@ -17,10 +17,17 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from rtrate.daemon.rawcan import (
+    _ANC_SIZE,
+    _HEAD,
+    BATCH_MAX,
     CAN_EFF_FLAG,
     CAN_ERR_FLAG,
     CAN_RTR_FLAG,
+    CANFD_MTU,
+    SCM_TIMESTAMPNS,
+    SO_RXQ_OVFL,
     RawCanSocket,
+    control_messages,
     kernel_stamp_s,
 )
 from rtrate.values import CanFrame
@@ -77,3 +84,103 @@ def test_a_write_is_one_struct_can_frame(pair: tuple[RawCanSocket, socket.socket
     assert CAN_FRAME.unpack(peer.recv(16)) == (0x0CFF6090 | CAN_EFF_FLAG, 2,
                                                b"\x01\x02" + bytes(6))
     assert CAN_FRAME.unpack(peer.recv(16)) == (0x7FF, 8, bytes(8))
+
+
+# -- the batch read (recvmmsg) ---------------------------------------------------------------
+_HDR = struct.Struct("@NiI")  # struct cmsghdr
+_ALIGN = socket.CMSG_SPACE(1) - socket.CMSG_LEN(0)
+
+
+def _cmsg(level: int, kind: int, data: bytes) -> bytes:
+    """One control message as the kernel writes it, padded to the next one."""
+    length = socket.CMSG_LEN(len(data))
+    pad = -length % _ALIGN
+    return _HDR.pack(length, level, kind) + bytes(socket.CMSG_LEN(0) - _HDR.size) + data \
+        + bytes(pad)
+
+
+_STAMP = st.builds(lambda s, ns: _cmsg(socket.SOL_SOCKET, SCM_TIMESTAMPNS,
+                                       struct.pack("@ll", s, ns)),
+                   st.integers(0, 2**33), st.integers(0, 999_999_999))
+_DROPS = st.builds(lambda n: _cmsg(socket.SOL_SOCKET, SO_RXQ_OVFL, struct.pack("@I", n)),
+                   st.integers(0, 2**32 - 1))
+# control messages of other kinds (SCM_TIMESTAMP, SO_TIMESTAMPING), of other levels
+_OTHER = st.builds(lambda level, kind, n: _cmsg(level, kind, bytes(n)),
+                   st.sampled_from([socket.SOL_SOCKET, 0x65]), st.sampled_from([29, 37]),
+                   st.integers(0, 16))
+# the control bytes of one message: the usual layouts, and others the general path must take
+_CONTROL = st.one_of(
+    _STAMP, st.tuples(_STAMP, _DROPS).map(b"".join), st.tuples(_DROPS, _STAMP).map(b"".join),
+    st.just(b""), st.lists(st.one_of(_OTHER, _STAMP, _DROPS), max_size=3).map(b"".join),
+).filter(lambda c: len(c) <= _ANC_SIZE)
+_CAN_ID = st.one_of(st.integers(0, 0x7FF), st.integers(0, 0x1FFFFFFF).map(lambda i: i | CAN_EFF_FLAG),
+                    st.integers(0, 2**32 - 1))
+
+
+@st.composite
+def _message(draw: st.DrawFn) -> tuple[bytes, bytes, bytes]:
+    """One recvmmsg message: its mmsghdr, frame buffer and control buffer bytes."""
+    fd = draw(st.booleans())  # a CAN FD frame, or a classic one
+    msg_len = CANFD_MTU if fd else 16  # what CAN_RAW gives
+    can_id = draw(_CAN_ID)
+    length = draw(st.integers(0, 64 if fd else 15))
+    payload = draw(st.binary(min_size=CANFD_MTU - 8, max_size=CANFD_MTU - 8))
+    frame = struct.pack("=IB3x", can_id, length) + payload
+    control = draw(_CONTROL)
+    flags = draw(st.sampled_from([0, 0, socket.MSG_DONTROUTE, int(socket.MSG_CTRUNC)]))
+    stale = draw(st.binary(min_size=_ANC_SIZE - len(control), max_size=_ANC_SIZE - len(control)))
+    return _HEAD.pack(len(control), flags, msg_len), frame, control + stale
+
+
+@given(st.lists(_message(), max_size=BATCH_MAX))
+def test_a_batch_is_parsed_as_each_of_its_messages_alone(
+        messages: list[tuple[bytes, bytes, bytes]]) -> None:
+    # the general path, per message: _frame of its bytes and the control messages recvmsg
+    # gives; so the batch parse must give the same frames and the same drop count
+    ours, peer = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        batch, alone = RawCanSocket(ours, "vcan9"), RawCanSocket(ours, "vcan9")
+        alone.kernel_drops = batch.kernel_drops = 7
+        heads, data, control = (b"".join(part) for part in zip(*messages)) if messages \
+            else (b"", b"", b"")
+        expected = []
+        for head, frame, ctrl in messages:
+            control_len, _, msg_len = _HEAD.unpack(head)
+            expected.append(alone._frame(frame[:msg_len], control_messages(ctrl[:control_len])))
+        assert batch.parse(heads, data, control) == expected
+        assert batch.kernel_drops == alone.kernel_drops
+    finally:
+        ours.close()
+        peer.close()
+
+
+def test_control_messages_are_what_recvmsg_gives(pair: tuple[RawCanSocket, socket.socket]) -> None:
+    raw, peer = pair
+    sock = raw._sock
+    sock.setsockopt(socket.SOL_SOCKET, SCM_TIMESTAMPNS, 1)  # = SO_TIMESTAMPNS
+    peer.send(CAN_FRAME.pack(0x123, 8, bytes(8)))
+    size = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)
+    _, ancdata, _, _ = sock.recvmsg(CANFD_MTU, size, socket.MSG_PEEK)
+    assert [kind for _, kind, _ in ancdata] == [SCM_TIMESTAMPNS]
+    frames = raw.read_many(4)  # the same message, through recvmmsg
+    seconds, nanoseconds = struct.unpack("@ll", ancdata[0][2])
+    assert frames == [CanFrame(kernel_stamp_s(seconds, nanoseconds), 0x123, bytes(8), False,
+                               "vcan9")]
+    assert control_messages(_cmsg(*ancdata[0])) == ancdata
+
+
+def test_a_batch_read_takes_what_is_queued_up_to_its_limit(
+        pair: tuple[RawCanSocket, socket.socket]) -> None:
+    raw, peer = pair
+    raw._sock.setsockopt(socket.SOL_SOCKET, SCM_TIMESTAMPNS, 1)  # = SO_TIMESTAMPNS
+    assert raw.read_many(8) == []
+    sent = [(0x0CFF5080 + i % 3, bytes([i]) * (i % 9)) for i in range(BATCH_MAX + 10)]
+    before = time.time()
+    for ident, data in sent:
+        peer.send(CAN_FRAME.pack(ident | CAN_EFF_FLAG, len(data), data.ljust(8, b"\0")))
+    got = raw.read_many(5) + raw.read_many(1000) + raw.read_many(1000)
+    assert raw.read_many(1000) == []
+    assert [(f.arbitration_id, f.data, f.is_extended_id) for f in got] == \
+        [(ident, data, True) for ident, data in sent]
+    stamps = [f.timestamp_s for f in got]
+    assert stamps == sorted(stamps) and before - 1.0 < stamps[0] <= time.time()

@@ -23,12 +23,25 @@ dropped because the receive queue was full, which is how a daemon that fell behi
 how much it lost. (python-can's own ``recv`` expects a single control message and must not
 be called on the socket afterwards; the daemon never does.)
 
+Behind the bus, :meth:`RawCanSocket.read_many` takes what is queued with one ``recvmmsg``
+(Linux; libc through ctypes, since Python's socket module has no ``recvmmsg``) instead of
+a ``recvmsg`` per frame: under emulation a system call costs tens of µs, more than the
+frame's parsing. The messages land in buffers made once; ``struct.iter_unpack`` reads
+their frames and control messages, and a message of any other shape (CAN FD, an error or
+remote frame, control messages not in the usual order) is parsed by :meth:`_frame`, the
+path of a single read, from the same bytes, so both paths give the same frames
+(tests/test_daemon_rawcan.py pins them). Where libc has no ``recvmmsg`` it reads frame by
+frame.
+
 struct can_frame (linux/can.h), 16 bytes: u32 can_id (flags in bits 29..31), u8 len,
 3 bytes padding, 8 data bytes; struct canfd_frame is 72 bytes with 64 data bytes.
 """
 
 from __future__ import annotations
 
+import ctypes
+import errno
+import os
 import select
 import socket
 import struct
@@ -49,10 +62,105 @@ _TIMESPEC = struct.Struct("@ll")
 _COUNT = struct.Struct("@I")
 _ANC_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_COUNT.size)
 _TX = struct.Struct("=IB3x8s")
-_DONTWAIT = socket.MSG_DONTWAIT
+_DONTWAIT = int(socket.MSG_DONTWAIT)
 _SOL_SOCKET = socket.SOL_SOCKET
 _RTR_OR_ERR = CAN_RTR_FLAG | CAN_ERR_FLAG
 _new_frame = tuple.__new__  # CanFrame(...) without NamedTuple's keyword handling
+CAN_MTU = 16
+BATCH_MAX = 64  # frames per recvmmsg
+_MSG_CTRUNC = int(socket.MSG_CTRUNC)  # a plain int: IntFlag arithmetic costs a call
+
+
+class _IoVec(ctypes.Structure):
+    _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+
+class _MsgHdr(ctypes.Structure):
+    _fields_ = [("name", ctypes.c_void_p), ("namelen", ctypes.c_uint32),
+                ("iov", ctypes.c_void_p), ("iovlen", ctypes.c_size_t),
+                ("control", ctypes.c_void_p), ("controllen", ctypes.c_size_t),
+                ("flags", ctypes.c_int)]
+
+
+class _MMsgHdr(ctypes.Structure):
+    _fields_ = [("hdr", _MsgHdr), ("len", ctypes.c_uint)]
+
+
+# struct cmsghdr: size_t cmsg_len, int cmsg_level, int cmsg_type; its data at CMSG_LEN(0)
+_CMSG_HDR = struct.Struct("@NiI")
+_CMSG_DATA = socket.CMSG_LEN(0)
+_CMSG_ALIGN = socket.CMSG_SPACE(1) - _CMSG_DATA
+_STAMP_LEN = socket.CMSG_LEN(_TIMESPEC.size)
+_DROPS_AT = socket.CMSG_SPACE(_TIMESPEC.size)
+_DROPS_LEN = socket.CMSG_LEN(_COUNT.size)
+
+
+def _layout(*fields: tuple[int, str], size: int) -> struct.Struct:
+    """A native struct of ``fields`` (offset, format) in offset order, padded to ``size``."""
+    text, at = "@", 0
+    for offset, form in fields:
+        text += f"{offset - at}x{form}"
+        at = offset + struct.calcsize("@" + form)
+    layout = struct.Struct(f"{text}{size - at}x")
+    assert layout.size == size, (text, size)
+    return layout
+
+
+# The three views of message i of a recvmmsg: its header's controllen, flags and msg_len
+# (struct mmsghdr); its frame's can_id, len and first 8 data bytes; its control bytes as the
+# kernel lays them out for this socket (SCM_TIMESTAMPNS, then SO_RXQ_OVFL if not zero).
+_HEAD = _layout((_MsgHdr.controllen.offset, "N"), (_MsgHdr.flags.offset, "i"),
+                (_MMsgHdr.len.offset, "I"), size=ctypes.sizeof(_MMsgHdr))
+_DATA = _layout((0, "I"), (4, "B"), (8, "8s"), size=CANFD_MTU)
+_CTRL = _layout((0, "NiI"), (_CMSG_DATA, "ll"), (_DROPS_AT, "NiI"),
+                (_DROPS_AT + _CMSG_DATA, "I"), size=_ANC_SIZE)
+
+
+def _libc_recvmmsg() -> ctypes._CFuncPtr | None:  # type: ignore[name-defined]
+    try:
+        call = ctypes.CDLL(None, use_errno=True).recvmmsg
+    except (OSError, AttributeError):
+        return None
+    call.argtypes = (ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int, ctypes.c_void_p)
+    call.restype = ctypes.c_int
+    return call
+
+
+_RECVMMSG = _libc_recvmmsg()
+
+
+def control_messages(control: bytes) -> list[tuple[int, int, bytes]]:
+    """The ``(level, type, data)`` list ``socket.recvmsg`` gives for a message's control bytes."""
+    out = []
+    at = 0
+    while at + _CMSG_HDR.size <= len(control):
+        length, level, kind = _CMSG_HDR.unpack_from(control, at)
+        if length < _CMSG_DATA or at + length > len(control):
+            break
+        out.append((level, kind, control[at + _CMSG_DATA:at + length]))
+        at += (length + _CMSG_ALIGN - 1) & ~(_CMSG_ALIGN - 1)
+    return out
+
+
+class _Batch:
+    """recvmmsg's buffers, made once: BATCH_MAX messages of CANFD_MTU bytes and _ANC_SIZE
+    control bytes each, their iovecs and headers, and the headers as they are before a call
+    (the kernel writes each used header's lengths and flags)."""
+
+    def __init__(self) -> None:
+        n = BATCH_MAX
+        self.data = ctypes.create_string_buffer(n * CANFD_MTU)
+        self.control = ctypes.create_string_buffer(n * _ANC_SIZE)
+        self.iov = (_IoVec * n)()
+        self.headers = (_MMsgHdr * n)()
+        data, control = ctypes.addressof(self.data), ctypes.addressof(self.control)
+        for i in range(n):
+            self.iov[i].base, self.iov[i].len = data + i * CANFD_MTU, CANFD_MTU
+            hdr = self.headers[i].hdr
+            hdr.iov, hdr.iovlen = ctypes.addressof(self.iov[i]), 1
+            hdr.control, hdr.controllen = control + i * _ANC_SIZE, _ANC_SIZE
+        self.pristine = ctypes.create_string_buffer(bytes(self.headers), ctypes.sizeof(self.headers))
+        self.used = 0  # headers the last call wrote
 
 
 def kernel_stamp_s(seconds: int, nanoseconds: int) -> float:
@@ -76,6 +184,8 @@ class RawCanSocket:
         sock.setsockopt(_SOL_SOCKET, SO_RXQ_OVFL, 1)
         self._poll = select.poll()
         self._poll.register(sock.fileno(), select.POLLIN)
+        self._fd = sock.fileno()
+        self._batch = _Batch() if _RECVMMSG is not None else None
         # frames the kernel dropped because this socket's receive queue was full: the
         # kernel's running total since the socket was made (sent only when non-zero)
         self.kernel_drops = 0
@@ -97,6 +207,76 @@ class RawCanSocket:
         except BlockingIOError:
             return None
         return self._frame(raw, ancdata)
+
+    def read_many(self, limit: int) -> list[CanFrame]:
+        """Up to ``limit`` queued frames (at most BATCH_MAX), in order; [] when none is queued.
+
+        Never blocks; OSError as :meth:`read_queued` raises it.
+        """
+        batch = self._batch
+        if batch is None:
+            frames: list[CanFrame] = []
+            while len(frames) < limit and (frame := self.read_queued()) is not None:
+                frames.append(frame)
+            return frames
+        limit = min(limit, BATCH_MAX)
+        size = ctypes.sizeof(_MMsgHdr)
+        # the kernel wrote the lengths and flags of the headers it used: back to the buffers'
+        ctypes.memmove(batch.headers, batch.pristine, limit * size)
+        while True:
+            count = _RECVMMSG(self._fd, batch.headers, limit, _DONTWAIT, None)  # type: ignore[misc]
+            if count >= 0:
+                break
+            code = ctypes.get_errno()
+            if code in (errno.EAGAIN, errno.EWOULDBLOCK):
+                return []
+            if code != errno.EINTR:
+                raise OSError(code, os.strerror(code))
+        return self.parse(ctypes.string_at(batch.headers, count * size),
+                          ctypes.string_at(batch.data, count * CANFD_MTU),
+                          ctypes.string_at(batch.control, count * _ANC_SIZE))
+
+    def parse(self, heads: bytes, data: bytes, control: bytes) -> list[CanFrame]:
+        """The frames of a recvmmsg's messages: their headers (struct mmsghdr each), frame
+        buffers (CANFD_MTU bytes each) and control buffers (_ANC_SIZE bytes each).
+
+        The usual message -- a classic data frame, its stamp and maybe the drop count laid
+        out as this socket's kernel lays them out -- is read here; any other goes to
+        :meth:`_frame` with the control messages ``recvmsg`` would have given.
+        """
+        channel = self._channel
+        frames: list[CanFrame] = []
+        append = frames.append
+        drops = -1
+        for i, ((control_len, flags, msg_len), (can_id, length, payload),
+                (stamp_len, level, kind, seconds, nanoseconds, drops_len, drops_level,
+                 drops_kind, dropped)) in enumerate(zip(
+                    _HEAD.iter_unpack(heads), _DATA.iter_unpack(data),
+                    _CTRL.iter_unpack(control))):
+            if (msg_len == CAN_MTU and not can_id & _RTR_OR_ERR and length <= 8
+                    and not flags & _MSG_CTRUNC and control_len >= _STAMP_LEN
+                    and stamp_len == _STAMP_LEN and level == _SOL_SOCKET
+                    and kind == SCM_TIMESTAMPNS):
+                if (control_len >= _DROPS_AT + _DROPS_LEN and drops_len == _DROPS_LEN
+                        and drops_level == _SOL_SOCKET and drops_kind == SO_RXQ_OVFL):
+                    drops = dropped
+                extended = can_id >= CAN_EFF_FLAG
+                # kernel_stamp_s and _frame's data frame, inline
+                append(_new_frame(CanFrame, (
+                    (seconds * 1_000_000 + nanoseconds // 1000) / 1e6,
+                    can_id & CAN_EFF_MASK if extended else can_id & CAN_SFF_MASK,
+                    payload if length == 8 else payload[:length], extended, channel,
+                    False, False, False)))
+            else:
+                if drops >= 0:
+                    self.kernel_drops = drops
+                    drops = -1
+                at = i * _ANC_SIZE
+                append(self._frame(data[i * CANFD_MTU:i * CANFD_MTU + msg_len],
+                                   control_messages(control[at:at + control_len])))
+        if drops >= 0:
+            self.kernel_drops = drops
+        return frames
 
     def _frame(self, raw: bytes, ancdata: list[tuple[int, int, bytes]]) -> CanFrame:
         can_id, length = _FRAME.unpack_from(raw)
