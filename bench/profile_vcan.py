@@ -43,8 +43,8 @@ STEPS: tuple[tuple[str, str, frozenset[str] | None], ...] = (
         ("_recv_internal", "capture_message", "dissect_can_frame"))),
     ("receive (python-can)", "can/bus.py", frozenset(("recv", "_matches_filters"))),
     ("receive (python-can)", "can/message.py", frozenset(("__init__", "_check"))),
-    ("receive (lean socket read)", "rtrate/daemon/rawcan.py", frozenset(("read", "read_queued",
-                                                                         "_frame"))),
+    ("receive (lean socket read)", "rtrate/daemon/rawcan.py", frozenset((
+        "read", "read_queued", "_frame", "read_many", "parse", "control_messages"))),
     ("receive (kernel calls)", "~", frozenset(("<method 'recvmsg' of '_socket.socket' objects>",
                                               "<method 'poll' of 'select.poll' objects>",
                                               "<built-in method select.select>"))),
@@ -67,8 +67,8 @@ STEPS: tuple[tuple[str, str, frozenset[str] | None], ...] = (
     ("encode (BRAKE_RATE, DIAG)", "rtrate/matrix/diag.py", None),
     ("pipeline and its clock", "rtrate/pipeline/", None),
     ("loop: emit, shed, late check", "rtrate/daemon/service.py", frozenset((
-        "_emit", "_on_frames", "_on_frame", "_pipeline_call", "<lambda>", "_on_late",
-        "_shed"))),
+        "_emit", "_on_frames", "_on_frame", "_pipeline_call", "<lambda>", "_count_late",
+        "_shed", "_behind"))),
     ("loop: wait computation, ticks", "rtrate/daemon/service.py", frozenset((
         "_wait_s", "_tick", "_up_step", "step", "next_due_s"))),
     ("housekeeping (watchdog, STATUS=, logs)", "rtrate/daemon/", None),

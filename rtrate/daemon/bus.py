@@ -201,6 +201,10 @@ def describe_error_frame(frame: CanFrame) -> tuple[str, bool, bool]:
     return ",".join(names), bool(bits & CAN_ERR_BUSOFF), bool(bits & CAN_ERR_RESTARTED)
 
 
+# recv_queued_many: frames read one by one before the rest of a backlog in one recvmmsg
+SINGLE_READS = 3
+
+
 class LiveBus:
     """One open python-can bus with the daemon's receive filter and send policy.
 
@@ -264,6 +268,38 @@ class LiveBus:
                     return frame
         except Exception as err:
             raise BusFault.from_error(err, "recv", self.settings.channel) from err
+
+    def recv_queued_many(self, limit: int) -> list[CanFrame]:
+        """Up to ``limit`` queued wanted frames (or error frames), in order; never waits.
+
+        On SocketCAN the first SINGLE_READS frames are read one by one and what is queued
+        after them with one ``recvmmsg`` (RawCanSocket.read_many): under emulation a
+        recvmmsg costs more than a recvmsg while it brings fewer than about four frames,
+        and less than half as much per frame from 8 on (bench/README.md). The frames the
+        id check drops count against ``limit``.
+        """
+        frames: list[CanFrame] = []
+        raw = self._raw
+        try:
+            if raw is None:
+                while len(frames) < limit and (frame := self._bus_recv(0.0)) is not None:
+                    frames.append(frame)
+            else:
+                while len(frames) < min(limit, SINGLE_READS):
+                    frame = raw.read_queued()
+                    if frame is None:
+                        break
+                    frames.append(frame)
+                else:
+                    if limit > SINGLE_READS:
+                        frames += raw.read_many(limit - SINGLE_READS)
+        except Exception as err:
+            if not frames:
+                raise BusFault.from_error(err, "recv", self.settings.channel) from err
+            # what was read goes on; a lasting fault raises again on the next read
+        if self._check_ids:
+            frames = [frame for frame in frames if self._wanted(frame)]
+        return frames
 
     def _recv_wanted(self, timeout_s: float) -> CanFrame | None:
         """After a dropped frame: the next wanted one within what is left of the timeout."""

@@ -216,15 +216,10 @@ class Service:
         self._rx_errors_in_row = 0
         if frame is None:
             self._tick()
+        elif self.clock.time() - frame.timestamp_s > DRAIN_AGE_S:
+            self._behind(bus, frame)  # it waited behind others: what is queued, at once
         else:
-            now = self.clock.time()
-            if frame.timestamp_s < now - self.config.timing.shed_after_s:
-                frame = self._shed(bus, frame)
-            if frame is not None:
-                if now - frame.timestamp_s > DRAIN_AGE_S and not frame.is_error_frame:
-                    self._on_frames(bus, frame)  # behind: what is queued, at once
-                else:
-                    self._on_frame(frame)
+            self._on_frame(frame)
         if bus.kernel_drops != self._kernel_drops_seen:
             self._on_kernel_drops(bus.kernel_drops)
         if bus.healthy and not self._backoff.at_initial and self._bus is bus:
@@ -240,35 +235,50 @@ class Service:
         wait = min(self.timing.max_wait_s, due, self._next_status - mono)
         return max(0.0, wait)
 
-    def _shed(self, bus: LiveBus, first: CanFrame) -> CanFrame | None:
-        """The loop fell behind: skip the queued frames too old to matter, in one sweep.
-
-        Sensor frames older than ``shed_after_s`` are read and counted, not processed (error
-        frames are still handled: they carry bus-off); the output clock then runs on to the
-        last of them, so the gap never looks like a clock jump, and what it emits for those
-        past times is too old to send (counted as late). Returns the first frame young
-        enough to process, or None when the queue ran empty.
-        """
-        oldest_kept = self.clock.time() - self.config.timing.shed_after_s
-        shed = 0
-        frame: CanFrame | None = first
-        last_t = first.timestamp_s
-        tap = self._tap
+    def _behind(self, bus: LiveBus, first: CanFrame) -> None:
+        """Behind the bus: ``first`` and what is queued after it (up to MAX_BATCH frames,
+        one read), the ones too old shed, the rest through Pipeline.process_many at once."""
+        frames = [first]
+        fault: BusFault | None = None
         try:
-            while frame is not None and frame.timestamp_s < oldest_kept:
-                if frame.is_error_frame:
-                    self._on_frame(frame)
-                else:
-                    shed += 1
-                    last_t = frame.timestamp_s
-                    if tap is not None:
-                        tap.on_received(frame)
-                frame = bus.recv_queued()
-        except BusFault as fault:
+            frames += bus.recv_queued_many(MAX_BATCH - 1)
+        except BusFault as err:  # handled once what was read is processed
+            fault = err
+        oldest_kept = self.clock.time() - self.config.timing.shed_after_s
+        if first.timestamp_s < oldest_kept:
+            frames = self._shed(frames, oldest_kept)
+        if frames:
+            self._on_frames(frames)
+        if fault is not None:
             self._on_fault(fault)
-            frame = None
+
+    def _shed(self, frames: list[CanFrame], oldest_kept: float) -> list[CanFrame]:
+        """The loop fell behind: skip the frames read before ``oldest_kept``, too old to matter.
+
+        Sensor frames older than ``shed_after_s`` are counted, not processed (error frames
+        are still handled: they carry bus-off); the output clock then runs on to the last
+        of them, so the gap never looks like a clock jump, and what it emits for those past
+        times is too old to send (counted as late). Returns the frames young enough to
+        process.
+        """
+        shed = 0
+        last_t = frames[0].timestamp_s
+        tap = self._tap
+        k = 0
+        for k, frame in enumerate(frames):  # k: the first frame kept
+            if frame.timestamp_s >= oldest_kept:
+                break
+            if frame.is_error_frame:
+                self._on_frame(frame)
+            else:
+                shed += 1
+                last_t = frame.timestamp_s
+                if tap is not None:
+                    tap.on_received(frame)
+        else:
+            k = len(frames)
         if not shed:  # only old error frames: handled, nothing skipped
-            return frame
+            return frames[k:]
         self.stats.rx_frames += shed
         self.stats.shed += shed
         self.pipeline.note_shed(self.stats.shed)
@@ -279,9 +289,14 @@ class Service:
         if last_t > self._ref_t:
             self._ref_t = last_t
             now = self.clock.time()
-            for past in self._pipeline_call(lambda p: p.advance(last_t)):
-                self._on_late(past, now - past.timestamp_s, Cause.TICK)  # not a burst of them
-        return frame
+            late = self._pipeline_call(lambda p: p.advance(last_t))
+            tap = self._tap
+            for past in late:  # what the clock owed for those times: not a burst of them
+                if tap is not None:
+                    tap.on_output(self.pipeline, past, False, Cause.TICK, None)
+            if late:
+                self._count_late(late, now)
+        return frames[k:]
 
     def _on_kernel_drops(self, total: int) -> None:
         new = total - self._kernel_drops_seen
@@ -301,36 +316,23 @@ class Service:
         if frame.is_error_frame:
             self._on_error_frame(frame)
 
-    def _on_frames(self, bus: LiveBus, first: CanFrame) -> None:
-        """Behind the bus: ``first`` and the frames queued after it, up to MAX_BATCH (and up
-        to an error frame), through Pipeline.process_many at once; the same outputs as one
-        by one (numpy through steady stretches), with the loop's work per frame left out."""
-        frames = [first]
-        fault: BusFault | None = None
-        try:
-            while len(frames) < MAX_BATCH:
-                frame = bus.recv_queued()
-                if frame is None:
-                    break
-                frames.append(frame)
-                if frame.is_error_frame:
-                    break
-        except BusFault as err:  # handled once what was read is processed
-            fault = err
+    def _on_frames(self, frames: list[CanFrame]) -> None:
+        """``frames`` through Pipeline.process_many at once: the same outputs as one by one
+        (numpy through steady stretches), with the loop's work per frame left out; then the
+        error frames among them as :meth:`_on_frame` handles one."""
         self.stats.rx_frames += len(frames)
         tap = self._tap
         if tap is not None:
             for frame in frames:
                 tap.on_received(frame)
-        last = frames[-1]
-        self._ref_t = last.timestamp_s
+        self._ref_t = frames[-1].timestamp_s
         measured: list[Measured | None] = []
         out = self._pipeline_call(lambda p: p.process_many(frames, measured))
         self._emit(out, Cause.FRAME, measured if len(measured) == len(out) else None)
-        if last.is_error_frame:
-            self._on_error_frame(last)
-        if fault is not None:
-            self._on_fault(fault)
+        bus = self._bus
+        for frame in frames:
+            if frame.is_error_frame and self._bus is bus:  # not after a bus-off closed it
+                self._on_error_frame(frame)
 
     def _tick(self) -> None:
         now = self.clock.time() - self.hold_back_s
@@ -380,15 +382,17 @@ class Service:
         pipeline = self.pipeline
         rate_id = pipeline.rate_frame_id
         now = self.clock.time()
-        stale_s = self.config.timing.stale_timeout_s
+        oldest_fresh = now - self.config.timing.stale_timeout_s
         tap = self._tap
         pair: Measured | None = None
+        late: list[CanFrame] = []
         for index, frame in enumerate(frames):
             if tap is not None:
                 pair = pipeline.measured_of(frame) if measured is None else measured[index]
-            age = now - frame.timestamp_s
-            if age > stale_s and pipeline.carries_estimate(frame):
-                self._on_late(frame, age, cause, pair)  # never an old input published as valid
+            if frame.timestamp_s < oldest_fresh and pipeline.carries_estimate(frame):
+                late.append(frame)  # never an old input published as valid
+                if tap is not None:
+                    tap.on_output(pipeline, frame, False, cause, pair)
                 continue
             sent = False
             bus = self._bus
@@ -410,16 +414,17 @@ class Service:
                 self.last_rate_frame = frame
             if tap is not None:
                 tap.on_output(pipeline, frame, sent, cause, pair)
+        if late:
+            self._count_late(late, now)
 
-    def _on_late(self, frame: CanFrame, age_s: float, cause: Cause,
-                 measured: Measured | None = None) -> None:
-        self.stats.tx_late += 1
-        self.pipeline.note_tx_late()
+    def _count_late(self, late: list[CanFrame], now: float) -> None:
+        """Count and log (throttled, once per emit) the frames not sent as too old when due."""
+        self.stats.tx_late += len(late)
+        self.pipeline.note_tx_late(len(late))
         self._throttle.log("late", self.clock.monotonic(), logging.WARNING,
-                           "frame 0x%X not sent: %.1f ms old when due (the loop fell behind); "
-                           "%d late so far", frame.arbitration_id, age_s * 1e3, self.stats.tx_late)
-        if self._tap is not None:
-            self._tap.on_output(self.pipeline, frame, False, cause, measured)
+                           "%d frames not sent, too old when due (the first 0x%X, %.1f ms old; "
+                           "the loop fell behind); %d late so far", len(late), late[0].arbitration_id,
+                           (now - late[0].timestamp_s) * 1e3, self.stats.tx_late)
 
     # -- faults -------------------------------------------------------------------------
     def _on_error_frame(self, frame: CanFrame) -> None:

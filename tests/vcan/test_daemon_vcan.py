@@ -194,3 +194,34 @@ def test_interface_removed_and_recreated_reopens_the_bus(tmp_path: Path, own_vca
         wait_until(lambda: service.stats.reopens == 1, "the reopen")
         sent = service.stats.tx_frames
         wait_until(lambda: service.stats.tx_frames > sent + 5, "output after the reopen")
+
+
+def test_a_batch_read_gives_what_reads_one_by_one_give(make_bus: Any) -> None:
+    """RawCanSocket.read_many (one recvmmsg) on a CAN_RAW socket against read_queued (a
+    recvmsg per frame) on another socket of the same interface: the kernel stamps a frame
+    once, so both must give the same frames, stamps included, and the same drop count."""
+    from rtrate.daemon.rawcan import BATCH_MAX, RawCanSocket
+
+    tx = make_bus()
+    batch = RawCanSocket(make_bus().socket, "b")
+    alone = RawCanSocket(make_bus().socket, "b")
+    sent = [can.Message(arbitration_id=0x0CFF5080 + i % 5, data=bytes([i % 256]) * (i % 9),
+                        is_extended_id=True) for i in range(BATCH_MAX + 40)]
+    sent += [can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=2,
+                         is_extended_id=False),
+             can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False)]
+    for msg in sent:
+        tx.send(msg, timeout=WAIT_S)
+    got: list[CanFrame] = []
+    deadline = time.monotonic() + WAIT_S
+    while len(got) < len(sent) and time.monotonic() < deadline:
+        got += batch.read_many(BATCH_MAX)
+    expected = []
+    while len(expected) < len(sent) and (frame := alone.read(WAIT_S)) is not None:
+        expected.append(frame)
+    assert got == expected
+    assert [(f.arbitration_id, f.data, f.is_remote_frame) for f in got] == \
+        [(m.arbitration_id, b"" if m.is_remote_frame else bytes(m.data), m.is_remote_frame)
+         for m in sent]
+    assert batch.read_many(BATCH_MAX) == []
+    assert batch.kernel_drops == alone.kernel_drops == 0
