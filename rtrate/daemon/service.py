@@ -6,13 +6,14 @@ plus the hold-back below, the watchdog ping, the STATUS= line, at most
 ``LoopTiming.max_wait_s``. A queued frame is read at once, so the loop works through what
 is queued before it sleeps again, and it ticks only when a whole wait passed without one.
 A frame read more than DRAIN_AGE_S after its kernel stamp waited behind others: the loop
-then reads what is queued after it too (up to MAX_BATCH frames, up to an error frame) and
-gives them to ``Pipeline.process_many`` at once, which gives the outputs ``process`` gives
-frame by frame (numpy through steady stretches), without the loop's work per frame.
+then reads what is queued after it too (up to MAX_BATCH frames; LiveBus.recv_queued_many,
+a backlog in one recvmmsg) and gives them to ``Pipeline.process_many`` at once, which gives
+the outputs ``process`` gives frame by frame (numpy through steady stretches), without the
+loop's work per frame.
 
 Real time when behind. A sensor frame older than ``timing.shed_after_s`` (100 ms) when read is
 shed: counted, not processed, and the pipeline's clock is only advanced to it, so a
-backlog costs one read per frame and the output clock never sees a jump. A frame that
+backlog costs little more than its reading and the output clock never sees a jump. A frame that
 would be sent later than its freshness allows is not sent (counted as late): a VALID or
 DEGRADED BRAKE_RATE frame whose inputs are older than ``timing.stale_timeout_s`` on the
 receive clock when it is due to go out, and the periodic frames the output clock owes for
