@@ -14,6 +14,7 @@ after (the frames that follow are the same).
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from dataclasses import replace
 from itertools import pairwise
 
@@ -111,11 +112,14 @@ KINDS = ("crc", "repeat", "jump", "lose", "pi_gap", "stale", "swap", "reserved",
          "full_scale", "short", "error", "remote", "fd", "other", "standard", *SHIFTS)
 
 
-def run(config: Config, frames: list[CanFrame], cuts: list[int], many: bool
+def run(config: Config, frames: list[CanFrame], cuts: list[int], many: bool,
+        prepare: Callable[[Pipeline], None] | None = None,
         ) -> tuple[list[tuple[CanFrame, Measured | None]], Pipeline]:
     """Everything the pipeline sends (the idle sink's frames in their place), each with the
-    pair it was published for (the CSV's p_i and p_d), and the pipeline."""
+    pair it was published for (the CSV's p_i and p_d), and the pipeline (``prepare``d)."""
     pipeline = Pipeline(config)
+    if prepare is not None:
+        prepare(pipeline)
     sent: list[tuple[CanFrame, Measured | None]] = []
 
     def sink(frames: list[CanFrame], measured: list[Measured | None] | None) -> None:
@@ -135,9 +139,10 @@ def run(config: Config, frames: list[CanFrame], cuts: list[int], many: bool
     return sent, pipeline
 
 
-def assert_same(config: Config, frames: list[CanFrame], cuts: list[int]) -> None:
-    one, p_one = run(config, frames, cuts, many=False)
-    many, p_many = run(config, frames, cuts, many=True)
+def assert_same(config: Config, frames: list[CanFrame], cuts: list[int],
+                prepare: Callable[[Pipeline], None] | None = None) -> None:
+    one, p_one = run(config, frames, cuts, many=False, prepare=prepare)
+    many, p_many = run(config, frames, cuts, many=True, prepare=prepare)
     assert many == one
     assert p_many.counters == p_one.counters
     assert p_many.outputs_by_status == p_one.outputs_by_status
@@ -157,17 +162,24 @@ def assert_same(config: Config, frames: list[CanFrame], cuts: list[int]) -> None
             x for f in later for x in p_one.process(f)]
 
 
+# estimators without a numpy form: their steady runs publish pair by pair
+KALMAN = replace(CONFIG, estimator=replace(CONFIG.estimator, kind="kalman"))
+LAG_COMPENSATED = replace(CONFIG, estimator=replace(CONFIG.estimator, rate_output="dpb_dt"))
+
+
+@pytest.mark.parametrize("config", [CONFIG, KALMAN, LAG_COMPENSATED],
+                         ids=["isothermal", "kalman", "lag-compensated"])
 @PROPERTY
 @given(start=st.integers(0, len(FRAMES) - 1), length=st.integers(1, 1500),
        disturbances=st.lists(st.tuples(st.integers(0, 10**6), st.sampled_from(KINDS)),
                              max_size=6),
        cuts=st.lists(st.integers(0, 10**6), max_size=4))
-def test_process_many_equals_process(start: int, length: int,
+def test_process_many_equals_process(config: Config, start: int, length: int,
                                      disturbances: list[tuple[int, str]], cuts: list[int]) -> None:
     frames = FRAMES[start:start + length] or FRAMES[:length]
     for where, kind in disturbances:
         frames = disturb(frames, where, kind) or frames
-    assert_same(CONFIG, frames, cuts)
+    assert_same(config, frames, cuts)
 
 
 def test_whole_recording_in_large_batches() -> None:
@@ -189,14 +201,38 @@ def test_whole_recording_in_large_batches() -> None:
     assert one_by_one < 0.05 * len(FRAMES)
 
 
-@pytest.mark.parametrize("change", [
-    lambda c: replace(c, estimator=replace(c.estimator, rate_output="dpb_dt")),
-    lambda c: replace(c, estimator=replace(c.estimator, kind="kalman")),
-])
-def test_configurations_without_a_numpy_form_go_frame_by_frame(change) -> None:  # type: ignore[no-untyped-def]
-    config = change(CONFIG)
-    assert Pipeline(config)._steady is None
+@pytest.mark.parametrize("config", [KALMAN, LAG_COMPENSATED], ids=["kalman", "lag-compensated"])
+def test_estimators_without_a_numpy_form_publish_pair_by_pair(config: Config) -> None:
+    pipeline = Pipeline(config)
+    assert pipeline._steady is not None and pipeline._steady.rates_many is None
     assert_same(config, FRAMES[:3000], [1000, 2000])
+    assert_same(config, FRAMES, list(range(1500, len(FRAMES), 1500)))
+
+
+@pytest.mark.parametrize("config", [KALMAN, LAG_COMPENSATED], ids=["kalman", "lag-compensated"])
+@pytest.mark.parametrize("span_s", [0.0005, 0.003, 0.03])
+def test_estimates_that_cannot_be_encoded_end_a_run(config: Config, span_s: float) -> None:
+    """Rates that are not finite for a while (one pair, a few, long enough for keep-alives):
+    INVALID_INPUT frames, the inputs not fresh, and the clock's keep-alives where process
+    sends them; a run published pair by pair must end after such a pair."""
+    t0 = FRAMES[600].timestamp_s
+
+    def poison(pipeline: Pipeline) -> None:
+        update = pipeline._update_values
+
+        def values(*pair: object) -> tuple[object, ...]:
+            estimate = update(*pair)  # type: ignore[arg-type]
+            if t0 <= estimate[0] < t0 + span_s:
+                return (estimate[0], float("nan"), *estimate[2:])
+            return tuple(estimate)
+
+        pipeline._update_values = values  # type: ignore[assignment,method-assign]
+
+    frames = FRAMES[:1500]
+    assert_same(config, frames, [300, 1200], prepare=poison)
+    one, _ = run(config, frames, [], many=False, prepare=poison)
+    statuses = {f.data[4] & 0x0F for f, _ in one if f.arbitration_id == 0x0CFF6090}
+    assert 2 in statuses  # INVALID_INPUT was sent
 
 
 def test_a_run_after_a_step_back_within_the_skew() -> None:

@@ -191,6 +191,11 @@ class OutputClock:
         self._set_bounds(due)
         return _NOTHING
 
+    @property
+    def last_pair_t(self) -> float | None:
+        """The time of the last pair noted since start or reset; None: none."""
+        return self._last_pair_t
+
     def note_pair(self, t_s: float) -> None:
         """Inputs are fresh at ``t_s``: the next keep-alive is due when they go stale."""
         self._last_pair_t = t_s

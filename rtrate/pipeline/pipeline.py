@@ -185,7 +185,7 @@ class Pipeline:
                 if p_d is not None:
                     pair = self._pair(t, p_d)
                     if pair is not None:
-                        out.append(self._publish(pair))
+                        out.append(self.publish(pair))
                 return out
             if quantity is _P_I:
                 p_i = self._p_i_value(data)
@@ -301,8 +301,10 @@ class Pipeline:
         while (due := clock.next_due_s()) <= limit:
             yield self._render(clock.advance(min(limit, due + IDLE_CHUNK_S)))
 
-    def _publish(self, pair: MeasurementValues) -> CanFrame:
-        """The BRAKE_RATE frame of one paired measurement's estimate.
+    def publish(self, pair: MeasurementValues) -> CanFrame:
+        """The BRAKE_RATE frame of one paired measurement's estimate (:meth:`process` of a
+        paired PD sample, and the steady runs of rtrate.pipeline.runs without a numpy
+        estimator).
 
         INITIALISING sends the markers (the inputs are fresh all the same); an estimate
         that cannot be encoded (not finite, or beyond a float once scaled) INVALID_INPUT,
@@ -408,7 +410,7 @@ class Pipeline:
     def note_steady_outputs(self, last_pair: MeasurementValues, last_frame: CanFrame,
                             last_status: RateStatus, valid: int, degraded: int) -> None:
         """rtrate.pipeline.runs published ``valid`` + ``degraded`` BRAKE_RATE frames, the last
-        ``last_frame`` for ``last_pair``: the state :meth:`_publish` leaves after them."""
+        ``last_frame`` for ``last_pair``: the state :meth:`publish` leaves after them."""
         self._pair_values = last_pair
         self._estimate_values = self._update_values(*last_pair)
         self._note_pair(last_pair[0])

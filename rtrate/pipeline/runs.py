@@ -30,10 +30,14 @@ frames costs more in numpy calls than ``process`` does and goes frame by frame.
 The numpy work is done once per batch, for every frame as if it were steady (checks,
 values, each PD frame's pair, estimate and payload but for its alive counter); a run then
 only takes its slice: the alive counters of its BRAKE_RATE frames (EncodedBatch.stamp) and
-the state it leaves. Only for configurations with a numpy form of every step: the
-decoders' SteadyForm, the estimator's ``rates_many`` (the isothermal one without lag
-compensation), the encoder's ``encode_valid_many``, and no container temperature input;
-:func:`steady_runs` gives None otherwise, and process_many goes frame by frame.
+the state it leaves. That needs a numpy form of every step: the decoders' SteadyForm, the
+estimator's ``rates_many`` (the isothermal one without lag compensation) and the encoder's
+``encode_valid_many``. An estimator without one (Kalman, lag compensation) carries state
+from sample to sample: there a run decodes and pairs with numpy as above and publishes its
+pairs one by one in order (``Pipeline.publish``, what ``process`` does with a pair), ending
+early after a pair that could not be noted fresh (an estimate that cannot be encoded), after
+which only ``process`` knows when the next keep-alive is due. With a container temperature
+input :func:`steady_runs` gives None, and process_many goes frame by frame.
 """
 
 from __future__ import annotations
@@ -147,10 +151,13 @@ class _Batch:
         # the first PI / PD frame at or after k (n: none)
         self.next_pi = np.minimum.accumulate(np.where(is_pi, index, n)[::-1])[::-1]
         self.next_pd = np.minimum.accumulate(np.where(is_pd, index, n)[::-1])[::-1]
-        # every PD frame's estimate and payload as a steady run gives them
-        rate_pa_s, p_b_pa, degraded = runs.rates_many(self.p_i, self.p_d)
-        self.encoded = runs.encode_many(rate_pa_s * _KPA, p_b_pa * _KPA, degraded,
-                                        runs.theta_a_k - _ZERO_C_K)
+        # every PD frame's estimate and payload as a steady run gives them (with a numpy
+        # estimator; else the run publishes pair by pair, SteadyRuns._publish_each)
+        self.encoded: EncodedBatch | None = None
+        if runs.rates_many is not None and runs.encode_many is not None:
+            rate_pa_s, p_b_pa, degraded = runs.rates_many(self.p_i, self.p_d)
+            self.encoded = runs.encode_many(rate_pa_s * _KPA, p_b_pa * _KPA, degraded,
+                                            runs.theta_a_k - _ZERO_C_K)
 
 
 _FIELDS = np.dtype([("b01", "<u2"), ("b23", "<u2"), ("b45", "<u2"), ("b6", "u1"), ("b7", "u1")])
@@ -161,8 +168,9 @@ class SteadyRuns:
 
     def __init__(self, pipeline: Pipeline, p_i: _Input, p_d: _Input,
                  rates_many: Callable[[np.ndarray, np.ndarray],
-                                      tuple[np.ndarray, np.ndarray, np.ndarray]],
-                 encode_many: Callable[[np.ndarray, np.ndarray, np.ndarray, float], EncodedBatch],
+                                      tuple[np.ndarray, np.ndarray, np.ndarray]] | None,
+                 encode_many: Callable[[np.ndarray, np.ndarray, np.ndarray, float],
+                                       EncodedBatch] | None,
                  theta_a_k: float) -> None:
         self._pipeline = pipeline
         self.p_i, self.p_d = p_i, p_d
@@ -190,8 +198,7 @@ class SteadyRuns:
                 each(frames[s:e + 1], out, measured)  # the short run and the frame that ends it
                 s = e + 1
             else:
-                self._steady(batch, s, e, out, measured)
-                s = e
+                s = self._steady(batch, s, e, out, measured)
 
     def _run_end(self, batch: _Batch, s: int, e: int) -> int:
         """The end of the steady run from ``s`` (module docstring), at most ``e``.
@@ -219,12 +226,22 @@ class SteadyRuns:
         return e
 
     def _steady(self, batch: _Batch, s: int, e: int, out: list[CanFrame],
-                measured: list[tuple[float, float] | None] | None) -> None:
-        """Frames s to e − 1, a steady run: their outputs and the pipeline's state after them."""
+                measured: list[tuple[float, float] | None] | None) -> int:
+        """Frames s to e − 1, a steady run: their outputs and the pipeline's state after them.
+
+        Returns where the run ended: e, or earlier when a pair published one by one was not
+        noted fresh (an estimate that could not be encoded: INVALID_INPUT), after which the
+        clock may owe a keep-alive that only ``process`` knows when to send.
+        """
         pipeline = self._pipeline
         t, value, byte6 = batch.t, batch.value, batch.byte6
-        pi_a, pi_b = np.searchsorted(batch.pi_at, (s, e)).tolist()
         pd_a, pd_b = np.searchsorted(batch.pd_at, (s, e)).tolist()
+        encoded = batch.encoded
+        if encoded is None and pd_b > pd_a:
+            published = self._publish_each(batch, pd_a, pd_b, out, measured)
+            if published < pd_b:  # stopped early: the run ends with that PD frame
+                pd_b, e = published, int(batch.pd_at[published - 1]) + 1
+        pi_a, pi_b = np.searchsorted(batch.pi_at, (s, e)).tolist()
         if pi_b > pi_a:
             last = int(batch.pi_at[pi_b - 1])
             self.p_i.decoder.accept_steady(pi_b - pi_a, int(byte6[last]))
@@ -232,14 +249,15 @@ class SteadyRuns:
         if pd_b > pd_a:
             last = int(batch.pd_at[pd_b - 1])
             self.p_d.decoder.accept_steady(pd_b - pd_a, int(byte6[last]))
+        if encoded is not None and pd_b > pd_a:
             produced = list(map(_new, repeat(CanFrame), zip(
                 batch.t_pd[pd_a:pd_b].tolist(), repeat(pipeline.rate_frame_id),
-                batch.encoded.stamp(pd_a, pd_b), repeat(pipeline.rate_frame_extended),
+                encoded.stamp(pd_a, pd_b), repeat(pipeline.rate_frame_extended),
                 repeat(pipeline.channel), _FALSE, _FALSE, _FALSE)))
             out += produced
             if measured is not None:
                 measured += zip(batch.p_i[pd_a:pd_b].tolist(), batch.p_d[pd_a:pd_b].tolist())
-            status = batch.encoded.status[pd_a:pd_b]
+            status = encoded.status[pd_a:pd_b]
             degraded = int(np.count_nonzero(status))
             k = pd_b - 1
             last_pair = (float(batch.t_pd[k]), float(batch.p_i[k]), float(batch.p_d[k]), None,
@@ -247,6 +265,27 @@ class SteadyRuns:
             pipeline.note_steady_outputs(last_pair, produced[-1], _STATUS[int(status[-1])],
                                          pd_b - pd_a - degraded, degraded)
         pipeline.clock.last_t = float(t[e - 1])
+        return e
+
+    def _publish_each(self, batch: _Batch, pd_a: int, pd_b: int, out: list[CanFrame],
+                      measured: list[tuple[float, float] | None] | None) -> int:
+        """The run's PD frames pd_a to pd_b − 1 (of the batch's), each pair published as
+        ``process`` publishes it (an estimator without a numpy form: Kalman, lag
+        compensation); returns the PD frame after the last one published, earlier than
+        pd_b when a pair was not noted fresh (see _steady)."""
+        pipeline = self._pipeline
+        publish, clock, measured_of = pipeline.publish, pipeline.clock, pipeline.measured_of
+        pairs = zip(batch.t_pd[pd_a:pd_b].tolist(), batch.p_i[pd_a:pd_b].tolist(),
+                    batch.p_d[pd_a:pd_b].tolist(), repeat(None),
+                    batch.p_i_t[pd_a:pd_b].tolist())
+        for k, pair in enumerate(pairs, pd_a + 1):
+            frame = publish(pair)
+            out.append(frame)
+            if measured is not None:
+                measured.append(measured_of(frame))
+            if clock.last_pair_t != pair[0]:
+                return k
+        return pd_b
 
 
 def steady_runs(pipeline: Pipeline) -> SteadyRuns | None:
@@ -254,7 +293,7 @@ def steady_runs(pipeline: Pipeline) -> SteadyRuns | None:
     decoder = pipeline.decoder
     encode_many = pipeline.rate_encoder.encode_valid_many
     rates_many = getattr(pipeline.estimator, "rates_many", None)
-    if rates_many is None or encode_many is None or Quantity.THETA_I in decoder.quantities:
+    if Quantity.THETA_I in decoder.quantities:
         return None
     inputs = []
     for quantity in (Quantity.P_I, Quantity.P_D):
