@@ -285,14 +285,11 @@ class LiveBus:
                 while len(frames) < limit and (frame := self._bus_recv(0.0)) is not None:
                     frames.append(frame)
             else:
-                while len(frames) < min(limit, SINGLE_READS):
-                    frame = raw.read_queued()
-                    if frame is None:
-                        break
+                singles = min(limit, SINGLE_READS)
+                while len(frames) < singles and (frame := raw.read_queued()) is not None:
                     frames.append(frame)
-                else:
-                    if limit > SINGLE_READS:
-                        frames += raw.read_many(limit - SINGLE_READS)
+                if len(frames) == SINGLE_READS < limit:  # more may be queued
+                    frames += raw.read_many(limit - SINGLE_READS)
         except Exception as err:
             if not frames:
                 raise BusFault.from_error(err, "recv", self.settings.channel) from err

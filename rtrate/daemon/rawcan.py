@@ -144,8 +144,8 @@ def control_messages(control: bytes) -> list[tuple[int, int, bytes]]:
 
 class _Batch:
     """recvmmsg's buffers, made once: BATCH_MAX messages of CANFD_MTU bytes and _ANC_SIZE
-    control bytes each, their iovecs and headers, and the headers as they are before a call
-    (the kernel writes each used header's lengths and flags)."""
+    control bytes each, their iovecs and headers, and a copy of the headers as they are
+    before a call (the kernel writes each used header's lengths and flags)."""
 
     def __init__(self) -> None:
         n = BATCH_MAX
@@ -160,7 +160,6 @@ class _Batch:
             hdr.iov, hdr.iovlen = ctypes.addressof(self.iov[i]), 1
             hdr.control, hdr.controllen = control + i * _ANC_SIZE, _ANC_SIZE
         self.pristine = ctypes.create_string_buffer(bytes(self.headers), ctypes.sizeof(self.headers))
-        self.used = 0  # headers the last call wrote
 
 
 def kernel_stamp_s(seconds: int, nanoseconds: int) -> float:

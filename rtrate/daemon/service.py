@@ -265,10 +265,8 @@ class Service:
         shed = 0
         last_t = frames[0].timestamp_s
         tap = self._tap
-        k = 0
-        for k, frame in enumerate(frames):  # k: the first frame kept
-            if frame.timestamp_s >= oldest_kept:
-                break
+        k = 0  # the first frame kept
+        while k < len(frames) and (frame := frames[k]).timestamp_s < oldest_kept:
             if frame.is_error_frame:
                 self._on_frame(frame)
             else:
@@ -276,8 +274,7 @@ class Service:
                 last_t = frame.timestamp_s
                 if tap is not None:
                     tap.on_received(frame)
-        else:
-            k = len(frames)
+            k += 1
         if not shed:  # only old error frames: handled, nothing skipped
             return frames[k:]
         self.stats.rx_frames += shed
@@ -291,7 +288,6 @@ class Service:
             self._ref_t = last_t
             now = self.clock.time()
             late = self._pipeline_call(lambda p: p.advance(last_t))
-            tap = self._tap
             for past in late:  # what the clock owed for those times: not a burst of them
                 if tap is not None:
                     tap.on_output(self.pipeline, past, False, Cause.TICK, None)
