@@ -15,6 +15,11 @@ the rest is other load on the machine). The accuracy of the three on the same da
 (RMS / p99 of |error| in % of peak, 5 ms after switching masked) is printed with it.
 
     .venv/bin/python bench/kalman_step.py [--scenarios paper,abs] [--repeat 7]
+        [--sensor-period-s 0.002] [--cores lean]
+
+``--sensor-period-s`` samples PI and PD at that period instead of the scenarios' 1 ms (the
+pairing and staleness limits scaled with it): a sample step longer than the core's
+MAX_SUBSTEP_S is predicted in several steps, so the cost per sample depends on the rate.
 
 It says first whether the estimator's modules are compiled (``make compile``, mypyc) or
 interpreted: the two differ by about 4× in cost, not in output.
@@ -23,6 +28,7 @@ interpreted: the two differ by about 4× in cost, not in output.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 import timeit
@@ -143,8 +149,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenarios", default="paper,abs,release")
     parser.add_argument("--repeat", type=int, default=7)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sensor-period-s", type=float, default=None,
+                        help="PI and PD sample period (default: the scenario's, 1 ms)")
+    parser.add_argument("--cores", default=",".join(CORES))
     args = parser.parse_args(argv)
     base = load_config(BUNDLED_CONFIG_PATH)
+    period_set: tuple[str, ...] = ()
+    if args.sensor_period_s is not None:
+        period = args.sensor_period_s
+        period_set = (f"sensors.pi.period_s={period!r}", f"sensors.pd.period_s={period!r}")
+        scale = max(1.0, period / 0.001)  # pairing and staleness as at 1 kHz
+        timing = dataclasses.replace(base.timing, max_skew_s=base.timing.max_skew_s * scale,
+                                     stale_timeout_s=base.timing.stale_timeout_s * scale)
+        base = dataclasses.replace(base, timing=timing)
+        print(f"PI and PD sampled every {period * 1e3:g} ms")
     labels = {s[0]: s for s in acc_bench.SCENARIOS}
     print(f"Kalman modules: {compiled_state()}\n")
     print("| scenario | core | µs per PD sample | RMS masked % | p99 masked % |")
@@ -152,12 +170,12 @@ def main(argv: list[str] | None = None) -> int:
     first = None
     for label in args.scenarios.split(","):
         _, name, overrides = labels[label]
-        result = simulate(load_scenario(name, overrides), args.seed)
+        result = simulate(load_scenario(name, tuple(overrides) + period_set), args.seed)
         cfg = acc_bench.scenario_config(base, result, "kalman")
         ms = measurements(cfg, result)
         truth = acc_bench.truth_of(result)
         first = first or (cfg, ms)
-        for core in CORES:
+        for core in args.cores.split(","):
             reps = args.repeat if core == "lean" else max(1, args.repeat // 3)
             us = per_update_us(cfg, ms, core, reps)
             a = accuracy(acc_bench.published(cfg, result, KalmanEstimator(cfg, core=core)), truth)

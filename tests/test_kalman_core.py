@@ -11,7 +11,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rtrate.estimators.kalman.core import _REUSE_MAX_DU_PA, ContainerEKF
+from rtrate.estimators.kalman.core import _REUSE_MAX_DU_PA, MAX_SUBSTEP_S, ContainerEKF
 from rtrate.estimators.kalman.model import N_STATE, ContainerModel
 from rtrate.estimators.kalman.reference import FilterpyEKFCore, transition
 from rtrate.estimators.lagcomp import RateSmoother, lag_compensated_rate, lag_weights
@@ -79,26 +79,49 @@ def _driven(core: ContainerEKF) -> ContainerEKF:
 
 @pytest.mark.parametrize("mode", ["ntu", "ambient"])
 @pytest.mark.parametrize(("ua", "du", "transient"), _STEPS)
+@pytest.mark.parametrize("dt", [0.001, MAX_SUBSTEP_S])
 def test_lean_mean_agrees_with_an_independent_rk4_integration(
-    mode: str, ua: float, du: float, transient: float
+    mode: str, ua: float, du: float, transient: float, dt: float
 ) -> None:
     """x⁻ of the closed-form step against filterpy's predict with an RK4 mean (reference.py).
 
     The lean step is second order, the RK4 reference fourth: over 1 ms they agree to about
-    1e-4 of the increment of p_i and θ; a dropped or mis-signed term of the step (the
-    Δt²/2 A f term, the a01 ∫(θ − θ₀) coupling, b1 Δu) moves p_i or θ by 1e-3 to 1e-2.
+    1e-4 of the increment of p_i and θ, the difference growing as Δt² relative to the
+    increment (MAX_SUBSTEP_S, the longest step taken whole, is 2.5 ms: 6.25×); a dropped or
+    mis-signed term of the step (the Δt²/2 A f term, the a01 ∫(θ − θ₀) coupling, b1 Δu)
+    moves p_i or θ by 1e-3 to 1e-2 at 1 ms, more over a longer step.
     """
     model = _model(mode)
     lean, ref = _driven(_core(model)), _driven(_core(model, FilterpyEKFCore))
     x0 = lean.x_array()
-    lean.predict(0.001, ua, ua + du, transient)
-    ref.predict(0.001, ua, ua + du, transient)
+    du *= dt / 0.001  # the same input ramp rate
+    lean.predict(dt, ua, ua + du, transient)
+    ref.predict(dt, ua, ua + du, transient)
     d_lean, d_ref = lean.x_array() - x0, ref.x_array() - x0
     assert d_lean[2] == d_ref[2] == 0.0  # ln h: a random walk
+    growth = (dt / 0.001) ** 2
     for i, rel in ((0, 3e-4), (1, 3e-4), (3, 5e-3), (4, 1e-6)):
-        assert d_lean[i] == pytest.approx(d_ref[i], rel=rel), i
+        assert d_lean[i] == pytest.approx(d_ref[i], rel=rel * growth), i
     # the covariance: the same F and Q, filterpy's F P Fᵀ + Q against the sparse products
     np.testing.assert_allclose(lean.p_array(), ref.p_array(), rtol=1e-12, atol=1e-12)
+
+
+def test_a_sample_step_up_to_max_substep_is_predicted_whole_a_longer_gap_in_equal_steps() -> None:
+    """A 500 Hz sample step (2 ms) is one prediction; a 6 ms gap three equal ones of 2 ms
+    (the fewest no longer than MAX_SUBSTEP_S), the input interpolated linearly, the
+    transient correction left out of a cut gap -- what the estimator's cost per sample at
+    500 Hz and its accuracy after a lost frame rest on (bench/README.md)."""
+    model = _model()
+    whole, by_hand = _driven(_core(model)), _driven(_core(model))
+    whole.predict(0.002, 400.0, 440.0, 5.0)
+    by_hand._substep(0.002, 400.0, 440.0, 5.0, None)
+    assert whole.x == by_hand.x and whole.P == by_hand.P
+    gap, steps = _driven(_core(model)), _driven(_core(model))
+    gap.predict(0.006, 400.0, 460.0, 5.0)
+    for k in range(3):
+        steps._substep(0.002, 400.0 + 20.0 * k, 400.0 + 20.0 * (k + 1), 0.0, None)
+    np.testing.assert_allclose(gap.x_array(), steps.x_array(), rtol=1e-15)
+    np.testing.assert_allclose(gap.p_array(), steps.p_array(), rtol=1e-13, atol=1e-20)
 
 
 @pytest.mark.parametrize("mode", ["ntu", "ambient"])

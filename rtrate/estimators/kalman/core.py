@@ -27,8 +27,10 @@ import numpy as np
 
 from rtrate.estimators.kalman.model import I_SENSOR, ContainerModel, Linearisation
 
-_MAX_SUBSTEP_S = 0.00125
-_NOMINAL_DT_S = 0.001
+# the longest prediction step taken whole: a 500 Hz sensor's period with its jitter (a
+# longer gap is cut into the fewest steps no longer than this); bench/README.md has the
+# accuracy at 1 kHz and 500 Hz sampling and what a step costs
+MAX_SUBSTEP_S = 0.0025
 # |u_m − u_a| up to which a linearisation at u_a is reused (5 σ of the default p_d noise)
 _REUSE_MAX_DU_PA = 10.0
 _CORR_EIG_FLOOR = 1e-9
@@ -128,10 +130,10 @@ class ContainerEKF:
         keeps the one of its last estimate); the step then takes f at the mid-point input to
         first order from it instead of linearising the model again (see _substep).
         """
-        if dt <= _MAX_SUBSTEP_S:
+        if dt <= MAX_SUBSTEP_S:
             self._substep(dt, u0, u1, du_transient, lin_u0)
             return
-        n = math.ceil(dt / _NOMINAL_DT_S)
+        n = math.ceil(dt / MAX_SUBSTEP_S)
         hs = dt / n
         for i in range(n):
             ua = u0 + (u1 - u0) * i / n

@@ -29,12 +29,11 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-from rtrate.estimators.kalman.core import ContainerEKF, _phis
+from rtrate.estimators.kalman.core import MAX_SUBSTEP_S, ContainerEKF, _phis
 from rtrate.estimators.kalman.model import N_STATE, ContainerModel, Linearisation
 
-_MAX_SUBSTEP_S = 0.00125
 _NOMINAL_DT_S = 0.001
-_RK4_STEPS = 4  # per prediction step of at most 1.25 ms (θ relaxes over tens of ms)
+_RK4_STEPS = 4  # per prediction step of at most MAX_SUBSTEP_S (θ relaxes over tens of ms)
 
 
 def transition(core: ContainerEKF, dt: float, ua: float, ub: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -112,10 +111,10 @@ class _NumpyCore(ContainerEKF, ABC):
         lin_u0: Linearisation | None = None,
     ) -> None:
         """As ContainerEKF.predict; ``lin_u0`` is not used (the model is linearised at u_m)."""
-        if dt <= _MAX_SUBSTEP_S:
+        if dt <= MAX_SUBSTEP_S:  # the lean core's steps, so that the two compare step by step
             self._numpy_step(dt, u0, u1, du_transient)
             return
-        n = math.ceil(dt / _NOMINAL_DT_S)
+        n = math.ceil(dt / MAX_SUBSTEP_S)
         for i in range(n):
             self._numpy_step(dt / n, u0 + (u1 - u0) * i / n, u0 + (u1 - u0) * (i + 1) / n, 0.0)
 
