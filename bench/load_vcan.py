@@ -17,11 +17,12 @@ PD frame. The second time ``rtrate run`` does (a subprocess, ``estimator.kind`` 
 Printed per program, over the frames after the warm-up:
 * CPU per sensor frame: its utime + stime during the play (/proc/PID/stat) over the sensor
   frames offered, and in % of one CPU;
-* PD frames without an answer (BRAKE_RATE frames of any status count: in a steady feed
-  every BRAKE_RATE frame after the first pair is caused by a PD sample);
-* latency from the PD frame's kernel stamp to its answer's: answers are matched to PD
-  frames in order, each to the earliest unanswered PD frame stamped before it -- exact while
-  every PD frame is answered before the next one arrives, an overestimate otherwise;
+* PD frames without an answer: answers are matched to PD frames by content (``evaluate``:
+  the floor echoes the PD payload; a BRAKE_RATE frame that carries an estimate, VALID or
+  DEGRADED, has the p_b of its PD frame in RATE_Pressure; a keep-alive answers none), so a
+  PD frame withheld as late or shed leaves no trace on the matches after it; answers that
+  match no PD frame are counted too;
+* latency from the PD frame's kernel stamp to its answer's;
 * for rtrate also its idle CPU (``--idle-s`` with no traffic: keep-alives and DIAG only),
   beside the idle floor's (the same frames from the least Python: a wake-up every 10 ms, one
   keep-alive, five DIAG frames every tenth wake-up), and what its stop line counts as
@@ -36,6 +37,7 @@ the ratios to the floor measured in the same run mean anything.
 from __future__ import annotations
 
 import argparse
+import bisect
 import contextlib
 import json
 import math
@@ -47,7 +49,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -76,6 +78,8 @@ from tests.support.vcan import (
 )
 
 ECHO_ID = 0x0CFF60F0  # the floor's answer
+# what the answer to a PD frame carries, from the PD frame and the PI frames before and after it
+Expected = Callable[[Frame, Frame | None, Frame | None], int | bytes]
 CAN_EFF_FLAG = 0x80000000
 
 # Unrelated traffic: J1939 messages of a truck's powertrain/body bus, and near misses of
@@ -222,6 +226,7 @@ class Result:
     play_cpu_s: float  # during the whole play
     latencies_us: list[float] = field(default_factory=list)
     behind: dict[str, int] = field(default_factory=dict)
+    stray: int = 0  # answers matched to no PD frame
 
     @property
     def unanswered(self) -> int:
@@ -239,30 +244,152 @@ class Result:
         return percentile(sorted(self.latencies_us), q)
 
 
+# an answer is matched to one of the MATCH_WINDOW PD frames stamped last before it (64 ms at
+# 500 Hz: estimates older than the stale timeout, 10 ms there, are not sent)
+MATCH_WINDOW = 32
+# the alignment's price of a PD frame left without an answer, in bits of RATE_Pressure
+SKIP_COST = 4.0
+MISS_CAP = 64.0  # and the most one answer's content mismatch costs
+BYTES_MISMATCH = 1e6  # an echo that is not the PD payload: never a match
+
+def expected_echo(pd: Frame, before: Frame | None, after: Frame | None) -> int | bytes:
+    """What the floor's answer to ``pd`` carries: the PD frame's payload."""
+    return pd.data
+
+
+def echo_key(frame: Frame) -> int | bytes | None:
+    return frame.data
+
+
+def _p_i_raw(frame: Frame) -> int:
+    return int.from_bytes(frame.data[0:2], "little")
+
+
+def expected_rate_pressure(interpolate: bool) -> Expected:
+    """What RATE_Pressure (raw, 20 Pa per bit) of rtrate's answer to a PD frame carries: p_i
+    + p_d measured, p_i that of the PI frame before it (the isothermal estimator's p_b) or,
+    with ``interpolate``, p_i interpolated to the PD frame's time between the PI frames
+    around it (the Kalman filter's posterior p_i is one at that time). -1 without a PI frame
+    before it: nothing matches."""
+    def expected(pd: Frame, before: Frame | None, after: Frame | None) -> int | bytes:
+        if before is None:
+            return -1
+        p_i_pa = _p_i_raw(before) * 20.0
+        if interpolate and after is not None and after.t > before.t:
+            p_i_pa += (_p_i_raw(after) * 20.0 - p_i_pa) * (pd.t - before.t) / (after.t - before.t)
+        p_d_pa = int.from_bytes(pd.data[0:2], "little") - 32000
+        return round((p_i_pa + p_d_pa) / 20.0)
+    return expected
+
+
+def rate_pressure_key(frame: Frame) -> int | bytes | None:
+    """A BRAKE_RATE frame's RATE_Pressure if it carries an estimate (RATE_Status 0 VALID or
+    1 DEGRADED), else None: a keep-alive answers no PD frame."""
+    return int.from_bytes(frame.data[2:4], "little") if frame.data[4] & 0x0F in (0, 1) else None
+
+
+def align(answer_t: Sequence[float], got: Sequence[int | bytes], pd_t: Sequence[float],
+          wanted: Sequence[int | bytes]) -> list[int | None]:
+    """Each answer's PD frame (an index into ``pd_t``), or None: the monotone assignment of
+    least cost (dynamic programming), each answer to one of the MATCH_WINDOW PD frames
+    stamped last before it, later answers to later PD frames; cost: the content mismatch
+    |got − wanted| per match (capped at MISS_CAP; bytes: 0 or BYTES_MISMATCH), SKIP_COST per
+    PD frame left without an answer. An answer with no PD frame left to take is None."""
+    # states of the last answer placed: PD index -> (cost, state index); back[k] = (answer, j, prev)
+    back: list[tuple[int, int, int]] = []
+    prev: list[tuple[int, float, int]] = []  # (j, cost, state index), ascending j
+    for a, (t, g) in enumerate(zip(answer_t, got)):
+        hi = bisect.bisect_right(pd_t, t)  # PD frames stamped up to the answer: [0, hi)
+        states: list[tuple[int, float, int]] = []
+        k = 0
+        best, best_state = math.inf, -1  # min over the states j' < j of cost' − SKIP_COST j'
+        for j in range(max(0, hi - MATCH_WINDOW), hi):
+            while k < len(prev) and prev[k][0] < j:
+                value = prev[k][1] - SKIP_COST * prev[k][0]
+                if value < best:
+                    best, best_state = value, prev[k][2]
+                k += 1
+            if prev and best_state < 0:
+                continue  # no earlier answer's PD frame before j
+            want = wanted[j]
+            if isinstance(g, int) and isinstance(want, int):
+                miss = min(float(abs(g - want)), MISS_CAP)
+            else:
+                miss = 0.0 if g == want else BYTES_MISMATCH
+            before = best + SKIP_COST * (j - 1) if prev else SKIP_COST * j
+            states.append((j, before + miss, len(back)))
+            back.append((a, j, best_state if prev else -1))
+        if states:
+            prev = states
+    matched: list[int | None] = [None] * len(answer_t)
+    if prev:
+        n = len(pd_t)
+        _, _, state = min(prev, key=lambda s: s[1] + SKIP_COST * (n - 1 - s[0]))
+        while state >= 0:
+            a, j, state = back[state]
+            matched[a] = j
+    return matched
+
+
 def evaluate(name: str, frames: list[Frame], answer_id: int, warmup_s: float, play_cpu_s: float,
-             play_s: float) -> Result:
-    """Answers matched in order to the PD frames stamped ``warmup_s`` after the first on;
-    the CPU of the warm-up is left out in proportion to the PD frames in it."""
-    every = [f.t for f in frames if f.can_id == PD_ID]
-    t_from = every[0] + warmup_s
-    pds = [t for t in every if t >= t_from]
-    answers = [f.t for f in frames if f.can_id == answer_id and f.t >= t_from]
+             play_s: float, *, expected: Expected = expected_echo,
+             key: Callable[[Frame], int | bytes | None] = echo_key) -> Result:
+    """Answers matched by content to PD frames (:func:`align`), counted from ``warmup_s``
+    after the first PD frame on; the CPU of the warm-up is left out in proportion to the PD
+    frames in it.
+
+    An answer is a frame whose ``key`` is not None: the floor's echoes the PD payload;
+    rtrate's carries an estimate (VALID or DEGRADED; a keep-alive answers no PD frame) with
+    p_b in RATE_Pressure, which moves by up to 31 bits per PD frame of the feed and differs
+    from the measured p_i + p_d by ±5 bits for nine answers in ten (the Kalman filter's
+    posterior p_i). A PD frame left without an answer (withheld as late, shed) and a frame
+    that answers none then shift no match after them; near the sine's extremes, where p_b
+    stands still for a few PD frames, the alignment takes the order of the answers, so an
+    answer after PD frames without one may be matched to one of those (too long a latency).
+    Checked in process (the pipeline's own answers to this feed at 500 Hz, sent 0.7 to
+    2.7 ms after their PD frame, 5 % of them left out at random): isothermal, 5 of 4,757
+    answers matched too early (p99 2.68 ms); Kalman, 863 (p99 4.6 ms); with the gaps in
+    bursts of 1 to 12 instead, 0 and 320 (p99 2.69 and 4.4 ms).
+    """
+    every: list[Frame] = []
+    around: list[list[Frame | None]] = []  # per PD frame: the PI frames before and after it
+    waiting: list[list[Frame | None]] = []
+    pi: Frame | None = None
+    answers: list[Frame] = []
+    got: list[int | bytes] = []
+    for frame in frames:
+        if frame.can_id == PI_ID:
+            pi = frame
+            for pair in waiting:
+                pair[1] = frame
+            waiting.clear()
+        elif frame.can_id == PD_ID:
+            every.append(frame)
+            around.append([pi, None])
+            waiting.append(around[-1])
+        elif frame.can_id == answer_id and (value := key(frame)) is not None:
+            answers.append(frame)
+            got.append(value)
+    wanted = [expected(pd, before, after) for pd, (before, after) in zip(every, around)]
+    matched = align([f.t for f in answers], got, [pd.t for pd in every], wanted)
+    t_from = every[0].t + warmup_s
+    pds = [pd for pd in every if pd.t >= t_from]
     cpu_s = play_cpu_s * len(pds) / len(every)
     result = Result(name, 2 * len(pds), len(pds), 0, cpu_s, play_s, play_cpu_s)
-    i = 0
-    for t in answers:
-        if i < len(pds) and pds[i] <= t:
-            result.latencies_us.append((t - pds[i]) * 1e6)
+    for answer, j in zip(answers, matched):
+        if j is None:
+            result.stray += answer.t >= t_from
+        elif every[j].t >= t_from:
+            result.latencies_us.append((answer.t - every[j].t) * 1e6)
             result.answered += 1
-            i += 1
     return result
 
 
 def play(channel: str, log: Path, answer_id: int, pid: int, tmp: Path,
          timeout_s: float) -> tuple[list[Frame], float, float]:
-    """candump records PD and the answers while canplayer plays ``log``; (frames, play
+    """candump records PI, PD and the answers while canplayer plays ``log``; (frames, play
     seconds, CPU seconds of process ``pid`` meanwhile)."""
-    dump = Candump(channel, [PD_ID, answer_id], tmp / f"recorded-{answer_id:X}.log")
+    dump = Candump(channel, [PI_ID, PD_ID, answer_id], tmp / f"recorded-{answer_id:X}.log")
     try:
         time.sleep(0.3)
         cpu0, t0 = process_cpu_s(pid), time.monotonic()
@@ -347,7 +474,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         finally:
             daemon.stop()
         result = evaluate(f"rtrate ({args.estimator})", frames, RATE_ID, args.warmup_s, cpu,
-                          seconds)
+                          seconds, key=rate_pressure_key,
+                          expected=expected_rate_pressure(args.estimator == "kalman"))
         figures = daemon.figures() or {}
         result.behind = {key: int(figures.get(key, -1)) for key in ("kernel_drops", "shed", "late")}
         results.append(result)
@@ -355,11 +483,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"\n{n_pd} PD frames and {n_other} other frames per play; measured from "
           f"{args.warmup_s:g} s after the first PD frame")
     print("| program | CPU per sensor frame | CPU during play | PD frames without an answer "
-          "| latency p50 / p99 / max (µs) |")
-    print("|---|---|---|---|---|")
+          "| answers of no PD frame | latency p50 / p99 / max (µs) |")
+    print("|---|---|---|---|---|---|")
     for r in results:
         print(f"| {r.name} | {r.cpu_us_per_frame:.0f} µs | {r.cpu_percent:.1f} % | "
-              f"{r.unanswered} of {r.pd_frames} | {r.p(50):.0f} / {r.p(99):.0f} / "
+              f"{r.unanswered} of {r.pd_frames} | {r.stray} | {r.p(50):.0f} / {r.p(99):.0f} / "
               f"{max(r.latencies_us, default=math.nan):.0f} |")
     floor_r, rt = results
     print(f"\nrtrate idle (no traffic, {args.idle_s:g} s): {idle_pct:.1f} % of one CPU (the idle "
@@ -390,7 +518,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                          "json": str(args.json)},
             "results": [{"name": r.name, "cpu_us_per_frame": r.cpu_us_per_frame,
                          "cpu_percent": r.cpu_percent, "unanswered": r.unanswered,
-                         "pd_frames": r.pd_frames, "p50_us": r.p(50), "p99_us": r.p(99),
+                         "pd_frames": r.pd_frames, "stray_answers": r.stray,
+                         "p50_us": r.p(50), "p99_us": r.p(99),
                          "behind": r.behind} for r in results],
             "idle_cpu_percent": idle_pct, "idle_floor_cpu_percent": idle_floor,
             "ratios": ratios, "goals": goals}, indent=2))
