@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+import time as _time
 from dataclasses import dataclass
 from enum import Enum
 from typing import Protocol
@@ -29,19 +29,15 @@ class Clock(Protocol):
 
 
 class SystemClock:
-    """time.time (CLOCK_REALTIME, SocketCAN's and the virtual bus's clock), time.monotonic."""
+    """time.time (CLOCK_REALTIME, SocketCAN's and the virtual bus's clock), time.monotonic.
 
-    def time(self) -> float:
-        """Receive-clock seconds."""
-        return time.time()
+    The functions themselves, not methods that call them: the loop reads the clocks several
+    times per frame, and a Python frame per reading is a cost for nothing.
+    """
 
-    def monotonic(self) -> float:
-        """Monotonic seconds."""
-        return time.monotonic()
-
-    def sleep(self, seconds: float) -> None:
-        """Block for ``seconds``."""
-        time.sleep(seconds)
+    time = staticmethod(_time.time)  # receive-clock seconds
+    monotonic = staticmethod(_time.monotonic)  # monotonic seconds
+    sleep = staticmethod(_time.sleep)  # block for the given seconds
 
 
 class Cause(Enum):
