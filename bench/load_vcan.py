@@ -252,6 +252,7 @@ SKIP_COST = 4.0
 MISS_CAP = 64.0  # and the most one answer's content mismatch costs
 BYTES_MISMATCH = 1e6  # an echo that is not the PD payload: never a match
 
+
 def expected_echo(pd: Frame, before: Frame | None, after: Frame | None) -> int | bytes:
     """What the floor's answer to ``pd`` carries: the PD frame's payload."""
     return pd.data
@@ -295,7 +296,7 @@ def align(answer_t: Sequence[float], got: Sequence[int | bytes], pd_t: Sequence[
     stamped last before it, later answers to later PD frames; cost: the content mismatch
     |got − wanted| per match (capped at MISS_CAP; bytes: 0 or BYTES_MISMATCH), SKIP_COST per
     PD frame left without an answer. An answer with no PD frame left to take is None."""
-    # states of the last answer placed: PD index -> (cost, state index); back[k] = (answer, j, prev)
+    # back[k] = (answer, PD index, back index of the answer before): the states placed so far
     back: list[tuple[int, int, int]] = []
     prev: list[tuple[int, float, int]] = []  # (j, cost, state index), ascending j
     for a, (t, g) in enumerate(zip(answer_t, got)):
@@ -348,8 +349,9 @@ def evaluate(name: str, frames: list[Frame], answer_id: int, warmup_s: float, pl
     answer after PD frames without one may be matched to one of those (too long a latency).
     Checked in process (the pipeline's own answers to this feed at 500 Hz, sent 0.7 to
     2.7 ms after their PD frame, 5 % of them left out at random): isothermal, 5 of 4,757
-    answers matched too early (p99 2.68 ms); Kalman, 863 (p99 4.6 ms); with the gaps in
-    bursts of 1 to 12 instead, 0 and 320 (p99 2.69 and 4.4 ms).
+    answers matched to an earlier PD frame than their own (p99 2.68 ms); Kalman, 863 (p99
+    4.6 ms); with the gaps in bursts of 1 to 12 instead, 0 and 320 (p99 2.69 and 4.4 ms).
+    So a Kalman run's p99 is an overestimate by up to a PD period or two where it withholds.
     """
     every: list[Frame] = []
     around: list[list[Frame | None]] = []  # per PD frame: the PI frames before and after it
