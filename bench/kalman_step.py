@@ -153,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="PI and PD sample period (default: the scenario's, 1 ms)")
     parser.add_argument("--cores", default=",".join(CORES))
     args = parser.parse_args(argv)
+    cores = args.cores.split(",")
+    if unknown := [core for core in cores if core not in CORES]:
+        parser.error(f"--cores: unknown {', '.join(unknown)}; expected some of {', '.join(CORES)}")
     base = load_config(BUNDLED_CONFIG_PATH)
     period_set: tuple[str, ...] = ()
     if args.sensor_period_s is not None:
@@ -175,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         ms = measurements(cfg, result)
         truth = acc_bench.truth_of(result)
         first = first or (cfg, ms)
-        for core in args.cores.split(","):
+        for core in cores:
             reps = args.repeat if core == "lean" else max(1, args.repeat // 3)
             us = per_update_us(cfg, ms, core, reps)
             a = accuracy(acc_bench.published(cfg, result, KalmanEstimator(cfg, core=core)), truth)

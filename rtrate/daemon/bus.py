@@ -259,16 +259,6 @@ class LiveBus:
             self.healthy = True
         return frame
 
-    def recv_queued(self) -> CanFrame | None:
-        """The next wanted frame if one is queued, else None (never waits)."""
-        try:
-            while True:
-                frame = self._raw.read_queued() if self._raw is not None else self._bus_recv(0.0)
-                if frame is None or not self._check_ids or self._wanted(frame):
-                    return frame
-        except Exception as err:
-            raise BusFault.from_error(err, "recv", self.settings.channel) from err
-
     def recv_queued_many(self, limit: int) -> list[CanFrame]:
         """Up to ``limit`` queued wanted frames (or error frames), in order; never waits.
 
