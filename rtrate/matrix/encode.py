@@ -117,6 +117,17 @@ class BrakeRateEncoder:
             stamp.next_counter = (key[1] + 1) & 0x0F
         return data
 
+    def peek_markers(self, status: RateStatus, count: int) -> list[bytes]:
+        """The payloads the next ``count`` calls of :meth:`encode_marker` with ``status`` will
+        give, without advancing the alive counter (what the kernel is handed to send ahead,
+        rtrate.daemon.bcm)."""
+        stamp = self._e2e
+        start = stamp.next_counter
+        try:
+            return [self.encode_marker(status) for _ in range(count)]
+        finally:
+            stamp.next_counter = start
+
     def encode_checked(
         self,
         rate_kpa_s: float | None,

@@ -174,6 +174,19 @@ class OutputClock:
             return -math.inf
         return min(self._keepalive_due(), self._next_diag_t)
 
+    def idle_keepalives(self, count: int) -> tuple[RateStatus, list[float]] | None:
+        """Status and due times of the next ``count`` keep-alives if no frame comes; None while
+        pairs are fresh (the next keep-alive then depends on when they go stale)."""
+        if not self._started or self._last_pair_t is not None:
+            return None
+        anchor, k, period = self._idle_us, self._idle_k, self._keepalive_us
+        return self._idle_status, [grid_s(anchor + (k + j) * period) for j in range(count)]
+
+    @property
+    def next_diag_s(self) -> float:
+        """Due time of the next RTRATE_DIAG pages."""
+        return self._next_diag_t
+
     def tick(self, t_s: float) -> Sequence[Due]:
         """What is due at the timestamp ``t_s`` of a received frame (usually nothing)."""
         last_t = self.last_t

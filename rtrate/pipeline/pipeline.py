@@ -276,6 +276,18 @@ class Pipeline:
         """The periodic frames due up to ``t_s``: keep-alives and RTRATE_DIAG."""
         return self._render(self.clock.advance(t_s))
 
+    def planned_keepalives(self, count: int) -> list[CanFrame]:
+        """The next ``count`` keep-alives :meth:`advance` will emit if no frame comes first,
+        as it will emit them (payloads with their alive counters); [] while pairs are fresh.
+        Nothing changes: the daemon hands them to the kernel to send (rtrate.daemon.bcm)."""
+        plan = self.clock.idle_keepalives(count)
+        if plan is None:
+            return []
+        status, times = plan
+        payloads = self.rate_encoder.peek_markers(status, count)
+        head, tail = self._rate_id, (self._rate_ext, self._channel, False, False, False)
+        return [_new_tuple(CanFrame, (t, head, data) + tail) for t, data in zip(times, payloads)]
+
     def idle_frames(self, t_s: float) -> Iterator[list[CanFrame]]:
         """What the live daemon sends through a silence that a frame stamped ``t_s`` ends.
 
