@@ -68,6 +68,7 @@ def test_relative_dbc_path_resolves_against_the_config_file(tmp_path: Path) -> N
         ("can: {interface: ''}", "can.interface", "expected a non-empty string"),
         ("can: {inputs: {p_d: {data_id: 0x1FFFF}}}", "can.inputs.p_d.data_id", "expected an integer <= 65535"),
         ("can: {inputs: {p_d: {e2e: yes please}}}", "can.inputs.p_d.e2e", "expected true or false"),
+        ("can: {kernel_keepalives: 1}", "can.kernel_keepalives", "expected true or false"),
         ("can: {inputs: {p_x: {}}}", "can.inputs.p_x", "unknown key"),
         ("can: {inputs: {theta_i: {enabled: false, mesage: X}}}", "can.inputs.theta_i.mesage", "unknown key"),
         ("can: {outputs: {brake_rate: {period_s: 1}}}", "can.outputs.brake_rate.period_s", "unknown key"),

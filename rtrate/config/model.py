@@ -90,6 +90,8 @@ class CanConfig:
     brake_rate: OutputConfig
     diag: OutputConfig
     receive_own_messages: bool = False
+    # SocketCAN: idle keep-alives sent by the kernel's broadcast manager (rtrate.daemon.bcm)
+    kernel_keepalives: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -305,8 +307,10 @@ def _parse_can(s: Section, base_dir: Path) -> CanConfig:
     diag = _parse_output(outputs.section("diag"), "RTRATE_DIAG", 0xFF61)
     outputs.done()
     receive_own = s.boolean("receive_own_messages", False)
+    kernel_keepalives = s.boolean("kernel_keepalives", True)
     s.done()
-    return CanConfig(interface, channel, bitrate, dbc_path, p_i, p_d, theta_i, brake_rate, diag, receive_own)
+    return CanConfig(interface, channel, bitrate, dbc_path, p_i, p_d, theta_i, brake_rate, diag,
+                     receive_own, kernel_keepalives)
 
 
 IFNAMSIZ = 16  # Linux network interface names: at most 15 bytes and the NUL

@@ -137,13 +137,15 @@ class BusSettings:
     bitrate: int | None
     receive_own_messages: bool
     sensor_ids: tuple[SensorId, ...]
+    kernel_keepalives: bool = False  # idle keep-alives by CAN_BCM (SocketCAN only)
 
     @classmethod
     def from_config(cls, config: Config, sensor_ids: Iterable[SensorId]) -> BusSettings:
         """Settings of ``config.can`` with the pipeline's input identifiers."""
         can_cfg = config.can
         return cls(can_cfg.interface, can_cfg.channel, can_cfg.bitrate,
-                   can_cfg.receive_own_messages, tuple(sorted(set(sensor_ids))))
+                   can_cfg.receive_own_messages, tuple(sorted(set(sensor_ids))),
+                   can_cfg.kernel_keepalives and can_cfg.interface == "socketcan")
 
     @property
     def kernel_filtered(self) -> bool:

@@ -21,6 +21,19 @@ the times of shed frames (a burst of back-dated keep-alives helps nobody). A lat
 keep-alive or DIAG page is still sent: it claims nothing about the inputs. Kernel receive-queue drops (SO_RXQ_OVFL) are counted
 and logged. None of this happens while the daemon keeps up.
 
+Idle, the kernel sends the keep-alives (``can.kernel_keepalives``, SocketCAN; the CAN_BCM of
+rtrate.daemon.bcm). A tick that emits an idle keep-alive first hands the kernel that one and
+the ones the output clock will emit after it until the next RTRATE_DIAG pages
+(Pipeline.planned_keepalives, the pipeline's own frames), then sleeps until the first
+keep-alive after them is due: one wake-up per DIAG period instead of one per keep-alive.
+The pipeline emits the kernel's frames as usual and _emit skips them (``_owed``); a frame that
+arrives, a reload, a stop or a fault stops the job and settles what it sent (_settle), and
+the pipeline is brought to where the loop's own ticks would have brought it, so the frames
+on the bus and the pipeline's outputs are the same either way (tests/test_daemon_kernel_
+keepalives.py, and on vcan). What changes: the DIAG pages due inside a job's window go out
+when it ends, at most one keep-alive period late, and a keep-alive from the kernel may come
+before a DIAG page the pipeline emitted first (each message keeps its own order).
+
 Tick rule (why live output equals replay output). A received frame goes to
 ``Pipeline.process``, which first emits the periodic frames due up to the frame's receive
 timestamp -- exactly what replay does. Only when the receive times out (the socket queue was
@@ -37,14 +50,17 @@ output clock instead of emitting a burst of back-dated frames.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import threading
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
 import can
 
 from rtrate.config.model import Config
+from rtrate.daemon.bcm import MAX_FRAMES, Cyclic, CyclicSender
 from rtrate.daemon.bus import (
     SYS_CLASS_NET,
     BusFactory,
@@ -70,6 +86,8 @@ log = logging.getLogger("rtrate.daemon")
 # it takes what is queued after it too, up to MAX_BATCH frames, through one process_many
 DRAIN_AGE_S = 0.001
 MAX_BATCH = 64
+CyclicFactory = Callable[[str, Callable[[], float]], Cyclic]  # (channel, monotonic clock)
+KERNEL_POLL_S = 0.0005  # how often the loop looks whether a lagging kernel job has ended
 
 
 class Service:
@@ -81,7 +99,8 @@ class Service:
                  timing: LoopTiming | None = None, tx: TxPolicy | None = None,
                  tap: Tap | None = None, on_config: Callable[[Config], None] | None = None,
                  hold_back_s: float | None = None, sys_net: Path = SYS_CLASS_NET,
-                 background_reload: bool = False) -> None:
+                 background_reload: bool = False,
+                 cyclic_factory: CyclicFactory = CyclicSender) -> None:
         self.config = config
         self.pipeline = Pipeline(config)  # ConfigError / DbcError: exit 78 at start
         self.settings = BusSettings.from_config(config, sensor_ids(self.pipeline))
@@ -118,6 +137,12 @@ class Service:
         self._switch_interval = sys.getswitchinterval()
         self._reload_thread: threading.Thread | None = None
         self._reload_result: tuple[Config, Pipeline] | BaseException | None = None
+        self._cyclic_factory = cyclic_factory
+        self._cyclic: Cyclic | None = None  # the kernel's keep-alive sender while the bus is up
+        self._job: list[CanFrame] = []  # the keep-alives of its running job ([]: none)
+        self._owed: deque[CanFrame] = deque()  # the job's frames the pipeline has not emitted
+        self._job_end_due = math.inf  # due time of the first keep-alive after the job
+        self._job_end_limit = math.inf  # the latest the loop waits for the job's last frame
         self._started = False
         self._stopped = False
 
@@ -143,6 +168,7 @@ class Service:
             self._bus = self._open(self.settings)
         except BusFault as fault:
             raise BusError(f"cannot open the CAN bus: {fault}") from fault
+        self._open_cyclic()
         now = self.clock.time()
         self._ref_t = now
         self._emit(self._pipeline_call(lambda p: p.start(now)), Cause.START)
@@ -182,6 +208,8 @@ class Service:
         self._stopped = True
         self.notifier.stopping()
         try:
+            self._end_job()
+            self._close_cyclic()
             if self._bus is not None and self._started:
                 now = self.clock.time()
                 self._emit([self.pipeline.stop_frame(now)], Cause.STOP)
@@ -217,10 +245,13 @@ class Service:
         self._rx_errors_in_row = 0
         if frame is None:
             self._tick()
-        elif self.clock.time() - frame.timestamp_s > DRAIN_AGE_S:
-            self._behind(bus, frame)  # it waited behind others: what is queued, at once
         else:
-            self._on_frame(frame)
+            if self._job or self._owed:  # the inputs are back: the loop sends again
+                self._end_job()
+            if self.clock.time() - frame.timestamp_s > DRAIN_AGE_S:
+                self._behind(bus, frame)  # it waited behind others: what is queued, at once
+            else:
+                self._on_frame(frame)
         if bus.kernel_drops != self._kernel_drops_seen:
             self._on_kernel_drops(bus.kernel_drops)
         if bus.healthy and not self._backoff.at_initial and self._bus is bus:
@@ -228,12 +259,18 @@ class Service:
 
     def _wait_s(self) -> float:
         """How long the receive may block: until the next deadline, at most max_wait_s."""
-        # the next periodic frame is emitted by a tick at its due time plus the hold-back
-        due = self.pipeline.next_due_s() + self.hold_back_s - self.clock.time()
+        # the next periodic frame is emitted by a tick at its due time plus the hold-back;
+        # while the kernel sends the keep-alives, the first one after its job
+        if self._job:
+            due = self._job_end_due + self.hold_back_s - self.clock.time()
+            longest = self.timing.kernel_window_s
+        else:
+            due = self.pipeline.next_due_s() + self.hold_back_s - self.clock.time()
+            longest = self.timing.max_wait_s
         mono = self.clock.monotonic()
         if self._watchdog_period is not None:
             due = min(due, self._next_watchdog - mono)
-        wait = min(self.timing.max_wait_s, due, self._next_status - mono)
+        wait = min(longest, due, self._next_status - mono)
         return max(0.0, wait)
 
     def _behind(self, bus: LiveBus, first: CanFrame) -> None:
@@ -333,6 +370,13 @@ class Service:
 
     def _tick(self) -> None:
         now = self.clock.time() - self.hold_back_s
+        if self._job and now >= self._job_end_due:  # the kernel's job should be done
+            if now < self._job_end_limit and not self._job_finished():
+                # its timer lags (by its latency each period): wait for its last frame, so
+                # that the next keep-alive comes after it
+                self._job_end_due = now + KERNEL_POLL_S
+                return
+            self._end_job(catch_up=False)
         ref = self._ref_t
         if abs(now - ref) > self.config.timing.timestamp_jump_s:
             self._throttle.log("clock-jump", self.clock.monotonic(), logging.WARNING,
@@ -342,6 +386,8 @@ class Service:
             out = self._pipeline_call(lambda p: p.advance(stale_t) + p.start(now))
             self._ref_t = now
         else:
+            if self._cyclic is not None and not self._job:
+                self._arm(now)
             out = self._pipeline_call(lambda p: p.advance(now))
             self._ref_t = max(ref, now)
         self._emit(out, Cause.TICK)
@@ -364,6 +410,7 @@ class Service:
             if not self._pipeline_budget.spend(self.clock.monotonic()):
                 raise RtrateError(f"the pipeline failed {self.stats.pipeline_errors} times, "
                                   f"too often within a minute; last error: {err!r}") from err
+            self._abandon_job()  # its keep-alives were the failed pipeline's
             self.pipeline = Pipeline(self.config)
             now = self.clock.time()
             self._ref_t = now
@@ -383,9 +430,20 @@ class Service:
         tap = self._tap
         pair: Measured | None = None
         late: list[CanFrame] = []
+        owed = self._owed
         for index, frame in enumerate(frames):
             if tap is not None:
                 pair = pipeline.measured_of(frame) if measured is None else measured[index]
+            if owed and frame.arbitration_id == rate_id:
+                if frame.data == owed[0].data:  # the kernel sent it (rtrate.daemon.bcm)
+                    owed.popleft()
+                    self.stats.tx_frames += 1
+                    self.stats.kernel_keepalives += 1
+                    self.last_rate_frame = frame
+                    if tap is not None:
+                        tap.on_output(pipeline, frame, True, cause, pair)
+                    continue
+                self._kernel_mismatch(frame, owed[0])
             if frame.timestamp_s < oldest_fresh and pipeline.carries_estimate(frame):
                 late.append(frame)  # never an old input published as valid
                 if tap is not None:
@@ -423,6 +481,176 @@ class Service:
                            "the loop fell behind); %d late so far", len(late), late[0].arbitration_id,
                            (now - late[0].timestamp_s) * 1e3, self.stats.tx_late)
 
+    # -- keep-alives from the kernel (rtrate.daemon.bcm) --------------------------------
+    def _arm(self, now: float) -> None:
+        """Hand the idle keep-alives to the kernel, from the one this tick (to ``now``) emits
+        to the last one before the next RTRATE_DIAG pages, and sleep until then (_wait_s).
+
+        Nothing changes on the bus but who sends: the job's frames are the pipeline's own
+        (Pipeline.planned_keepalives), skipped by _emit as the pipeline emits them. The job
+        starts before the tick's pages are sent, so the keep-alive keeps its period whatever
+        they cost, and the tick that ends the job is at the due time of the first keep-alive
+        after it: the pages due in a job's window go out at most one keep-alive period late,
+        with what they would have said. Only one keep-alive may be due by ``now`` (a loop
+        that fell further behind sends them itself), and the job is one of two or more.
+        """
+        pipeline, cyclic = self.pipeline, self._cyclic
+        if cyclic is None or self._bus is None:
+            return
+        period = self.config.timing.keepalive_period_s
+        skip = len(self._owed)  # the ended job's frames the pipeline has yet to emit
+        diag = pipeline.clock.next_diag_s
+        if diag <= now:  # this tick emits them: the window ends at the next ones
+            diag += self.config.timing.diag_period_s
+        end = min(diag, now + self.timing.kernel_window_s)
+        plan = pipeline.planned_keepalives(
+            min(skip + MAX_FRAMES + 1, skip + int((end - now) / period) + 3))[skip:]
+        if len(plan) < 3 or not plan[0].timestamp_s <= now < plan[1].timestamp_s:
+            return
+        job = [frame for frame in plan[:MAX_FRAMES] if frame.timestamp_s < end]
+        if len(job) < 2 or len(job) == len(plan):  # nothing to hand over, or no end to the job
+            return
+        try:
+            cyclic.start(pipeline.rate_frame_id, pipeline.rate_frame_extended,
+                         [frame.data for frame in job], period)
+        except OSError as err:
+            self._kernel_failed(err)
+            return
+        self._job = job
+        self._owed.extend(job)  # _emit skips the first one in this tick: the kernel sent it
+        self._job_end_due = plan[len(job)].timestamp_s
+        self._job_end_limit = self._job_end_due + period
+
+    def _job_finished(self) -> bool:
+        """The kernel has sent every frame of its job (True also when it cannot tell)."""
+        try:
+            return self._cyclic is None or self._cyclic.finished()
+        except OSError as err:
+            self._kernel_failed(err)
+            return True
+
+    def _end_job(self, catch_up: bool = True) -> None:
+        """Stop the kernel's job (if one runs) and bring the pipeline level with what it sent
+        (:meth:`_settle`). ``catch_up`` (a frame arrived, a reload, a stop): the pipeline is
+        advanced as the loop's own ticks would have advanced it by now (each periodic frame
+        at its due time plus the hold-back), so the frame that ended the job comes after what
+        they would have emitted, as without the kernel. A tick that ends the job (``catch_up``
+        False) advances the pipeline itself.
+        """
+        if not self._job and not self._owed:
+            return
+        self._settle(self._cyclic)
+        owed = self._owed
+        if not catch_up:
+            return
+        upto = self.clock.time() - self.hold_back_s
+        if owed:
+            upto = max(upto, owed[-1].timestamp_s)
+        self._emit(self._pipeline_call(lambda p: p.advance(upto)), Cause.TICK)
+        self._ref_t = max(self._ref_t, upto)
+        if owed:
+            log.error("the pipeline did not emit the %d keep-alives the kernel sent ahead of "
+                      "it; the alive counter on the bus is ahead by as many", len(owed))
+            owed.clear()
+
+    def _settle(self, cyclic: Cyclic | None) -> None:
+        """Stop the running job and settle what it sent.
+
+        The pipeline emitted the job's first ``emitted`` frames, the kernel sent ``sent``.
+        Fewer sent (the kernel's timer lagged the output clock): the rest go out now, late
+        (a keep-alive claims nothing about the inputs). More sent: ``_owed`` keeps those the
+        pipeline has yet to emit, and _emit counts them as the kernel's when it does.
+        """
+        job, owed = self._job, self._owed
+        if not job:
+            return
+        emitted = len(job) - len(owed)
+        self._job = []
+        self._job_end_due = math.inf
+        sent, ambiguous, failure = emitted, False, None
+        if cyclic is not None:
+            try:
+                sent, ambiguous = cyclic.stop()
+            except OSError as err:  # what it sent is unknown: taken as what was emitted
+                failure = err
+        if ambiguous:
+            self.stats.kernel_ambiguous += 1
+            self._throttle.log("kernel-stop", self.clock.monotonic(), logging.INFO,
+                               "stopped the kernel's keep-alives at the instant one was due: "
+                               "counted as sent (%d such stops)", self.stats.kernel_ambiguous)
+        if sent < emitted:
+            owed.clear()
+            for frame in job[sent:emitted]:
+                self._send_late(frame)
+        while len(owed) > max(0, sent - emitted):
+            owed.pop()
+        if failure is not None:
+            self._kernel_failed(failure)
+
+    def _send_late(self, frame: CanFrame) -> None:
+        """Send a keep-alive _emit took for the kernel's when the kernel did not send it."""
+        self.stats.kernel_keepalives -= 1
+        bus = self._bus
+        sent = False
+        if bus is not None:
+            try:
+                sent = bus.send(frame)
+            except BusFault as fault:
+                self._on_fault(fault)
+        if not sent:
+            self.stats.tx_frames -= 1
+            self.stats.tx_dropped += 1
+            self.pipeline.note_tx_dropped()
+
+    def _kernel_mismatch(self, frame: CanFrame, expected: CanFrame) -> None:
+        """The pipeline emitted a BRAKE_RATE frame other than the kernel's next one (a bug):
+        stop the kernel's job; the loop sends from here on."""
+        log.error("kernel keep-alive handover out of step: the pipeline emitted %s at %.6f, the "
+                  "kernel has %s for %.6f; the kernel's job is stopped", frame.data.hex(),
+                  frame.timestamp_s, expected.data.hex(), expected.timestamp_s)
+        self._abandon_job()
+
+    def _abandon_job(self) -> None:
+        """Stop the kernel's job without settling what it sent (its pipeline is gone)."""
+        self._owed.clear()
+        if self._job and self._cyclic is not None:
+            try:
+                self._cyclic.stop()
+            except OSError as err:
+                self._kernel_failed(err)
+        self._job = []
+        self._job_end_due = math.inf
+
+    def _open_cyclic(self) -> None:
+        if not self.settings.kernel_keepalives or self._cyclic is not None:
+            return
+        try:
+            self._cyclic = self._cyclic_factory(self.settings.channel, self.clock.monotonic)
+        except OSError as err:
+            self._throttle.log("kernel-open", self.clock.monotonic(), logging.WARNING,
+                               "keep-alives from the kernel are not available on %s (%s): the "
+                               "loop sends them", self.settings.channel, err)
+
+    def _close_cyclic(self) -> None:
+        """Close the kernel's sender (with the bus, or after a failure); what its job sent
+        is settled first, and the pipeline's later ticks emit those frames as sent."""
+        cyclic = self._cyclic
+        if cyclic is None:
+            return
+        self._cyclic = None
+        self._settle(cyclic)
+        try:
+            cyclic.close()
+        except OSError as err:
+            log.debug("closing the kernel's keep-alive sender: %s", err)
+
+    def _kernel_failed(self, err: OSError) -> None:
+        """A CAN_BCM call failed: the loop sends the keep-alives until the bus is reopened."""
+        self._throttle.log("kernel-failed", self.clock.monotonic(), logging.WARNING,
+                           "keep-alives from the kernel failed on %s (%s): the loop sends them",
+                           self.settings.channel, err)
+        self._close_cyclic()
+
     # -- faults -------------------------------------------------------------------------
     def _on_error_frame(self, frame: CanFrame) -> None:
         # The pipeline counted it (DIAG_BusErrors), as replay does; here: log, and bus-off.
@@ -455,6 +683,7 @@ class Service:
         if self._bus is not None:
             self._bus.close()
             self._bus = None
+        self._close_cyclic()  # after the bus: nothing it owes is sent on a failing bus
         if self._down_since is None:
             self._down_since = mono
         delay = self._backoff.next_delay()
@@ -476,6 +705,7 @@ class Service:
             return
         down_s = mono - self._down_since if self._down_since is not None else 0.0
         self._bus = bus
+        self._open_cyclic()
         self._down_since = None
         self._kernel_drops_seen = 0
         self.stats.reopens += 1
@@ -571,6 +801,7 @@ class Service:
         settings = BusSettings.from_config(config, sensor_ids(pipeline))
         new_bus: LiveBus | None = None
         reopen = settings != self.settings
+        self._end_job()  # the running pipeline's keep-alives: settled before it goes
         if reopen:
             try:
                 new_bus = self._open(settings)
@@ -581,6 +812,7 @@ class Service:
             except BusFault as fault:
                 log.warning("new bus settings cannot be opened yet (%s); retrying with backoff",
                             fault)
+            self._close_cyclic()
             if self._bus is not None:
                 self._bus.close()
             self._bus = new_bus
@@ -591,6 +823,8 @@ class Service:
             else:
                 self._down_since = None
         self.config, self.pipeline, self.settings = config, pipeline, settings
+        if new_bus is not None:
+            self._open_cyclic()
         self.stats.reloads += 1
         now = self.clock.time()
         self._ref_t = now

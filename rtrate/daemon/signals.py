@@ -3,7 +3,8 @@
 SIGTERM and SIGINT request a stop, SIGHUP a reload. The main loop waits for a frame at most
 until its next periodic output is due -- a keep-alive at least every 10 ms, and never more
 than ``LoopTiming.max_wait_s`` -- so it sees the flags within milliseconds, well within
-systemd's stop timeout. Tests call :meth:`Control.on_signal` directly instead of sending signals.
+systemd's stop timeout; idle, while the kernel sends the keep-alives (rtrate.daemon.bcm), it
+waits until the next RTRATE_DIAG pages, at most ``LoopTiming.kernel_window_s``. Tests call :meth:`Control.on_signal` directly instead of sending signals.
 """
 
 from __future__ import annotations

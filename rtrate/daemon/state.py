@@ -27,6 +27,8 @@ class DaemonStats:
     kernel_drops: int = 0  # frames the kernel dropped from the full receive queue
     shed: int = 0  # sensor frames too old when read: skipped unprocessed (the loop was behind)
     tx_late: int = 0  # frames too old when due to be sent: not sent (see Service._emit)
+    kernel_keepalives: int = 0  # keep-alives the kernel sent for the loop (CAN_BCM)
+    kernel_ambiguous: int = 0  # kernel jobs stopped without knowing if their last frame went out
 
 
 def status_name(status: int) -> str:

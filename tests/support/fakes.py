@@ -140,6 +140,71 @@ class ScriptedBus(can.BusABC):
         self.closed = True
 
 
+class FakeKernel:
+    """The kernel's CAN_BCM sender (rtrate.daemon.bcm.Cyclic) on a :class:`Medium`: frame j of
+    a job goes out at its start + j·(period + ``lag_s``) on the fake clock, and lands in
+    ``medium.sent`` at that time once the job is stopped or :meth:`flush` is called."""
+
+    def __init__(self, medium: Medium, lag_s: float = 0.0) -> None:
+        self.medium = medium
+        self.lag_s = lag_s
+        self.opens = 0
+        self.jobs: list[tuple[float, int, list[bytes]]] = []  # (start, can id, payloads)
+        self.fail_start: BaseException | None = None
+        self._job: tuple[float, int, bool, list[bytes], float] | None = None
+        self._recorded = 0  # frames of the running job already in medium.sent
+
+    def factory(self, channel: str, monotonic: Any) -> FakeKernel:
+        """The service's ``cyclic_factory``."""
+        del channel, monotonic
+        self.opens += 1
+        return self
+
+    def start(self, can_id: int, extended: bool, payloads: Any, period_s: float) -> None:
+        if self.fail_start is not None:
+            raise self.fail_start
+        self.stop()
+        self._job = (self.medium.clock.t, can_id, extended, list(payloads), period_s)
+        self._recorded = 0
+        self.jobs.append((self.medium.clock.t, can_id, list(payloads)))
+        self.flush()  # the first frame goes out at once
+
+    def stop(self) -> Any:
+        from rtrate.daemon.bcm import Stopped
+
+        sent = self.flush()
+        self._job = None
+        return Stopped(sent, False)
+
+    def close(self) -> None:
+        self.stop()
+
+    def finished(self) -> bool:
+        if self._job is None:
+            return True
+        return self.flush() == len(self._job[3])
+
+    @property
+    def running(self) -> bool:
+        return self._job is not None
+
+    def flush(self) -> int:
+        """Record the running job's frames sent by now; how many it has sent."""
+        if self._job is None:
+            return 0
+        start, can_id, extended, payloads, period = self._job
+        now = self.medium.clock.t
+        times = [start + j * (period + self.lag_s) for j in range(len(payloads))]
+        sent = sum(1 for t in times if t <= now + 1e-12)
+        for j in range(self._recorded, sent):
+            msg = can.Message(timestamp=self.medium.clock.base + times[j], arbitration_id=can_id,
+                              is_extended_id=extended, data=payloads[j])
+            self.medium.sent.append((self.medium.clock.base + times[j], msg))
+        self.medium.sent.sort(key=lambda entry: entry[0])
+        self._recorded = sent
+        return sent
+
+
 def config_text(channel: str, *, interface: str = "virtual", extra: dict[str, str] | None = None) -> str:
     """The bundled config on ``interface``/``channel`` with an absolute DBC path."""
     text = BUNDLED_CONFIG_PATH.read_text(encoding="utf-8")

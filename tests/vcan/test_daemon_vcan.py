@@ -7,6 +7,7 @@ because the daemon's reopen backoff runs on the real clock.
 
 from __future__ import annotations
 
+import itertools
 import subprocess
 import threading
 import time
@@ -225,3 +226,66 @@ def test_a_batch_read_gives_what_reads_one_by_one_give(make_bus: Any) -> None:
          for m in sent]
     assert batch.read_many(BATCH_MAX) == []
     assert batch.kernel_drops == alone.kernel_drops == 0
+
+
+def test_a_kernel_job_sends_its_frames_and_stop_counts_what_went_out(
+        vcan_channel: str, make_bus: Any) -> None:
+    """rtrate.daemon.bcm.CyclicSender on the real CAN_BCM: the first frame at once, one per
+    period after it, the job's end, and a stop mid-job that counts exactly what went out."""
+    from rtrate.daemon.bcm import CyclicSender
+
+    rx = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
+    sender = CyclicSender(vcan_channel)
+    payloads = [bytes([i]) * 8 for i in range(5)]
+    try:
+        sender.start(RATE_ID, True, payloads, 0.010)
+        got = [rx.recv(WAIT_S) for _ in payloads]
+        assert [bytes(m.data) for m in got if m is not None] == payloads
+        gaps = [b.timestamp - a.timestamp for a, b in itertools.pairwise(got)]  # type: ignore[union-attr]
+        assert all(0.0099 <= gap <= 0.030 for gap in gaps), gaps
+        time.sleep(0.02)
+        assert sender.stop() == (5, False) and rx.recv(0.05) is None  # it ended by itself
+        many = [bytes([i]) * 8 for i in range(40)]
+        sender.start(RATE_ID, True, many, 0.010)
+        time.sleep(0.055)
+        sent, ambiguous = sender.stop()
+        time.sleep(0.03)
+        seen = []
+        while (msg := rx.recv(0.0)) is not None:
+            seen.append(bytes(msg.data))
+        assert seen == many[:len(seen)] and 3 <= len(seen) <= 39
+        assert sent == len(seen) or (ambiguous and sent == len(seen) + 1)
+    finally:
+        sender.close()
+
+
+def test_idle_keepalives_from_the_kernel_are_the_pipelines_with_counters_in_step(
+        tmp_path: Path, vcan_channel: str, make_bus: Any) -> None:
+    """The daemon idle, then a burst of sensor frames, then idle again: on the bus every
+    BRAKE_RATE frame the pipeline produced, once, in order, whoever sent it, and idle most
+    of them from the kernel."""
+    recorder = Recorder()
+    service = _service(tmp_path, vcan_channel, recorder)
+    ebs = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
+    tx = make_bus()
+    frames = stream(0.1, lambda t: 150.0 + 400.0 * t, lambda t: 1.0)
+    with Running(service):
+        time.sleep(0.6)
+        for frame in frames:
+            tx.send(_message(frame))
+            time.sleep(0.0005)
+        wait_until(lambda: len(recorder.received) >= len(frames), "all sensor frames")
+        time.sleep(0.6)
+    seen = []
+    while (msg := ebs.recv(0.2)) is not None:
+        seen.append(msg)
+    produced = [f for f, sent, _ in recorder.outputs if f.arbitration_id == RATE_ID and sent]
+    assert [bytes(m.data) for m in seen] == [f.data for f in produced]
+    assert service.stats.kernel_keepalives > 60, service.status_line()
+    # never a repeated alive counter (a frame withheld as late leaves a gap, as it should)
+    counters = [m.data[6] & 0x0F for m in seen]
+    assert all((b - a) % 16 for a, b in itertools.pairwise(counters)), service.status_line()
+    # idle, the kernel keeps the 10 ms period (its timer stretches it by its latency)
+    idle = [m.timestamp for m in seen if m.data[4] & 0x0F in (2, 3)]
+    gaps = sorted(b - a for a, b in itertools.pairwise(idle) if b - a < 0.05)
+    assert gaps[len(gaps) // 2] == pytest.approx(0.010, abs=0.001), gaps

@@ -1,0 +1,247 @@
+"""Keep-alives from the kernel (CAN_BCM) while idle: the same bus traffic, far fewer wake-ups.
+
+The kernel is :class:`tests.support.fakes.FakeKernel` on the scripted bus; the real one is
+tested on vcan (tests/vcan/test_daemon_vcan.py).
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import pytest
+
+from rtrate.daemon.runtime import Cause
+from rtrate.daemon.service import Service
+from rtrate.pipeline.pipeline import Pipeline
+from rtrate.values import CanFrame, RateStatus
+from tests.support.fakes import (
+    DIAG_ID,
+    RATE_ID,
+    START,
+    FakeClock,
+    FakeKernel,
+    Medium,
+    Tap,
+    fill,
+    make_config,
+    run_until,
+)
+from tests.synth import T0, stream
+
+KERNEL_OFF = {"kernel_keepalives: true": "kernel_keepalives: false"}
+
+
+def traffic() -> list[CanFrame]:
+    """Idle 0.5 s, pairs for 0.2 s, 0.4 s without (shorter than the jump limit), pairs
+    for 0.1 s, 1.3 s without (longer: the next frame restarts the output clock), 0.05 s."""
+    frames = stream(0.2, fill, lambda t: 1.0)
+    frames += [f._replace(timestamp_s=round(f.timestamp_s + 0.6, 6))
+               for f in stream(0.1, fill, lambda t: 1.5)]
+    frames += [f._replace(timestamp_s=round(f.timestamp_s + 2.0, 6))
+               for f in stream(0.05, fill, lambda t: 0.5)]
+    return frames
+
+
+def run(tmp_path: Path, frames: list[CanFrame], *, kernel: bool, until: float,
+        lag_s: float = 0.0, delay_s: float = 0.0):  # type: ignore[no-untyped-def]
+    """The service on a scripted SocketCAN bus, with (or without) the fake kernel."""
+    sub = tmp_path / ("kernel" if kernel else "loop")
+    sub.mkdir(exist_ok=True)
+    config = make_config(sub, "can9", interface="socketcan", extra=None if kernel else KERNEL_OFF)
+    clock = FakeClock(base=START)
+    medium = Medium(clock)
+    medium.deliver(frames, delay_s=delay_s)
+    fake = FakeKernel(medium, lag_s=lag_s)
+    tap = Tap(clock)
+    service = Service(config, clock=clock, tap=tap, bus_factory=medium.factory,
+                      cyclic_factory=fake.factory)
+    service.start()
+    run_until(service, clock, until)
+    service.stop()  # settles the kernel's job: what it sent is counted
+    return service, medium, fake, tap
+
+
+@pytest.fixture(autouse=True)
+def _links_up(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the scripted bus has no /sys/class/net entry: take every link as up
+    monkeypatch.setattr("rtrate.daemon.bus.link_problem", lambda channel, sys_net=None: None)
+
+
+def bus_traffic(medium: Medium, before: float) -> dict[int, list[bytes]]:
+    """The payloads of each message on the bus before ``before``, in order (the loop may
+    sleep through the end of a run up to one job's window later with the kernel sending;
+    a keep-alive the kernel sends goes out before the RTRATE_DIAG pages of the same tick)."""
+    out: dict[int, list[bytes]] = {RATE_ID: [], DIAG_ID: []}
+    for t, m in medium.sent:
+        if t < before:
+            out[m.arbitration_id].append(bytes(m.data))
+    return out
+
+
+
+
+def produced(tap: Tap, before: float) -> list[CanFrame]:
+    return [frame for frame in tap.frames() if frame.timestamp_s < before]
+
+
+def test_the_bus_carries_the_same_frames_whoever_sends_the_keepalives(tmp_path: Path) -> None:
+    frames = traffic()
+    until = frames[-1].timestamp_s + 0.5
+    cut = until - 0.25
+    kernel, k_medium, fake, k_tap = run(tmp_path, frames, kernel=True, until=until)
+    loop, l_medium, _, l_tap = run(tmp_path, frames, kernel=False, until=until)
+    # what the pipeline produced, and what went on the bus, frame for frame
+    assert produced(k_tap, cut) == produced(l_tap, cut)
+    assert bus_traffic(k_medium, cut) == bus_traffic(l_medium, cut)
+    assert kernel.stats.tx_frames == len(k_medium.sent) and loop.stats.tx_frames == len(l_medium.sent)
+    assert kernel.stats.kernel_keepalives > 150 and loop.stats.kernel_keepalives == 0
+    assert len(fake.jobs) >= 15 and fake.opens == 1
+    # the kernel sent the idle keep-alives at the times the loop does (due + hold-back)
+    k_rate = [t for t, m in k_medium.sent if m.arbitration_id == RATE_ID and t < cut]
+    l_rate = [t for t, m in l_medium.sent if m.arbitration_id == RATE_ID and t < cut]
+    assert k_rate == pytest.approx(l_rate, abs=1e-6)
+    # RTRATE_DIAG pages in a job's window wait for its end: at most one keep-alive period
+    k_diag = [t for t, m in k_medium.sent if m.arbitration_id == DIAG_ID and t < cut]
+    l_diag = [t for t, m in l_medium.sent if m.arbitration_id == DIAG_ID][:len(k_diag)]
+    period = kernel.config.timing.keepalive_period_s
+    assert all(0.0 <= a - b <= period + 1e-6 for a, b in zip(k_diag, l_diag, strict=True))
+    assert max(a - b for a, b in zip(k_diag, l_diag, strict=True)) > 0.001
+
+
+def test_idle_the_loop_wakes_once_per_diag_period(tmp_path: Path) -> None:
+    service, medium, _fake, _ = run(tmp_path, [], kernel=True, until=START + 2.0)
+    loop, _, _, _ = run(tmp_path, [], kernel=False, until=START + 2.0)
+    assert service._steps / 2.0 <= 12.0  # 10 DIAG periods and the STATUS= line, a second
+    assert loop._steps / 2.0 >= 100.0  # a keep-alive every 10 ms
+    rate = [t for t, m in medium.sent if m.arbitration_id == RATE_ID][:-1]  # (the stop's last)
+    gaps = [b - a for a, b in itertools.pairwise(rate)]
+    # the first one at the start, the next at its due time plus the hold-back, then 10 ms
+    assert len(rate) >= 199 and gaps[0] == pytest.approx(0.012, abs=1e-6)
+    assert gaps[1:] == pytest.approx([0.010] * (len(gaps) - 1), abs=1e-6)
+    pipeline = service.pipeline
+    idle = [bytes(m.data) for _, m in medium.sent if m.arbitration_id == RATE_ID][:-1]
+    assert all(((b[6] & 0x0F) - (a[6] & 0x0F)) % 16 == 1 for a, b in itertools.pairwise(idle))
+    assert {pipeline.describe_rate_frame(data)[2] for data in idle} == {RateStatus.INITIALISING}
+
+
+@pytest.mark.parametrize("lag_s", [0.0004, 0.0015])
+def test_a_lagging_kernel_timer_changes_the_times_not_the_frames(tmp_path: Path,
+                                                                 lag_s: float) -> None:
+    # 0.4 ms a period is what the emulated guest shows; 1.5 ms makes the kernel fall more
+    # than a period behind the output clock within a job
+    frames = traffic()
+    until = frames[-1].timestamp_s + 0.5
+    cut = until - 0.25
+    kernel, k_medium, _, k_tap = run(tmp_path, frames, kernel=True, until=until, lag_s=lag_s)
+    _, l_medium, _, l_tap = run(tmp_path, frames, kernel=False, until=until)
+    assert produced(k_tap, cut) == produced(l_tap, cut)
+    # each message's frames in the same order; the lagging kernel has sent a frame or two
+    # fewer by the cut
+    k_bus, l_bus = bus_traffic(k_medium, cut), bus_traffic(l_medium, cut)
+    for ident in (RATE_ID, DIAG_ID):
+        assert k_bus[ident] == l_bus[ident][:len(k_bus[ident])]
+        assert len(l_bus[ident]) - len(k_bus[ident]) <= 2
+    assert kernel.stats.tx_frames == len(k_medium.sent) and kernel.stats.tx_dropped == 0
+
+
+def test_a_frame_queued_late_behind_a_kernel_keepalive_comes_after_it_as_with_the_loop(
+        tmp_path: Path) -> None:
+    # every frame reaches the socket 3 ms after its stamp, beyond the 2 ms hold-back: the
+    # first one arrives after the keep-alive due just after its stamp went out
+    frames = traffic()
+    until = frames[-1].timestamp_s + 0.5
+    cut = until - 0.25
+    _, k_medium, _, k_tap = run(tmp_path, frames, kernel=True, until=until, delay_s=0.003)
+    _, l_medium, _, l_tap = run(tmp_path, frames, kernel=False, until=until, delay_s=0.003)
+    assert produced(k_tap, cut) == produced(l_tap, cut)
+    assert bus_traffic(k_medium, cut) == bus_traffic(l_medium, cut)
+
+
+def test_without_the_kernel_sender_the_loop_sends_the_keepalives(tmp_path: Path,
+                                                                 caplog: pytest.LogCaptureFixture) -> None:
+    config = make_config(tmp_path, "can9", interface="socketcan")
+    clock = FakeClock(base=START)
+    medium = Medium(clock)
+
+    def no_bcm(channel: str, monotonic: object) -> FakeKernel:
+        raise OSError(93, "Protocol not supported")
+
+    service = Service(config, clock=clock, bus_factory=medium.factory, cyclic_factory=no_bcm)
+    service.start()
+    run_until(service, clock, START + 0.2)
+    assert len(medium.sent_frames(RATE_ID)) >= 19 and service.stats.kernel_keepalives == 0
+    assert "keep-alives from the kernel are not available" in caplog.text
+
+
+def test_a_failing_kernel_job_hands_the_keepalives_back_to_the_loop(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    config = make_config(tmp_path, "can9", interface="socketcan")
+    clock = FakeClock(base=START)
+    medium = Medium(clock)
+    fake = FakeKernel(medium)
+    fake.fail_start = OSError(19, "No such device")
+    service = Service(config, clock=clock, bus_factory=medium.factory, cyclic_factory=fake.factory)
+    service.start()
+    run_until(service, clock, START + 0.2)
+    rate = [m for m in medium.sent_frames(RATE_ID)]
+    assert len(rate) >= 19 and service.stats.kernel_keepalives == 0 and not fake.jobs
+    assert "keep-alives from the kernel failed" in caplog.text
+
+
+def test_other_interfaces_and_a_config_that_says_no_never_use_the_kernel(tmp_path: Path) -> None:
+    for interface, extra in (("virtual", None), ("socketcan", KERNEL_OFF)):
+        sub = tmp_path / interface
+        sub.mkdir()
+        config = make_config(sub, "can9", interface=interface, extra=extra)
+        clock = FakeClock(base=START)
+        medium = Medium(clock)
+        fake = FakeKernel(medium)
+        service = Service(config, clock=clock, bus_factory=medium.factory,
+                          cyclic_factory=fake.factory)
+        service.start()
+        run_until(service, clock, START + 0.1)
+        assert fake.opens == 0 and len(medium.sent_frames(RATE_ID)) >= 9
+
+
+def test_stop_reload_and_bus_faults_end_the_kernel_job(tmp_path: Path) -> None:
+    config = make_config(tmp_path, "can9", interface="socketcan")
+    clock = FakeClock(base=START)
+    medium = Medium(clock)
+    fake = FakeKernel(medium)
+    from rtrate.config.model import load_config
+
+    service = Service(config, clock=clock, bus_factory=medium.factory, cyclic_factory=fake.factory,
+                      load_config=lambda: load_config(tmp_path / "rtrate.yaml"))
+    service.start()
+    run_until(service, clock, START + 0.155)
+    assert fake.running
+    service.reload()  # a new pipeline: the old one's keep-alives stop
+    assert not fake.running
+    run_until(service, clock, START + 0.31)
+    assert fake.running
+    service.stop()
+    assert not fake.running
+    last = medium.sent[-1][1]
+    assert last.arbitration_id == RATE_ID
+    assert service.pipeline.describe_rate_frame(bytes(last.data))[2] == RateStatus.NOT_AVAILABLE
+    counters = [m.data[6] & 0x0F for _, m in medium.sent if m.arbitration_id == RATE_ID]
+    # within each pipeline's life the alive counter steps by one
+    assert sum(1 for a, b in itertools.pairwise(counters) if (b - a) % 16 != 1) <= 1
+
+
+def test_planned_keepalives_are_what_advance_emits_and_change_nothing(tmp_path: Path) -> None:
+    config = make_config(tmp_path)
+    pipeline = Pipeline(config)
+    pipeline.start(START)
+    for frame in stream(0.02, fill, lambda t: 1.0):
+        pipeline.process(frame)
+    assert pipeline.planned_keepalives(5) == []  # pairs are fresh: nothing is planned
+    pipeline.advance(T0 + 0.04)  # stale now: INVALID_INPUT keep-alives every period
+    plan = pipeline.planned_keepalives(25)
+    again = pipeline.planned_keepalives(25)
+    out = [f for f in pipeline.advance(plan[-1].timestamp_s) if f.arbitration_id == RATE_ID]
+    assert plan == again == out
+    assert {pipeline.describe_rate_frame(f.data)[2] for f in out} == {RateStatus.INVALID_INPUT}
+    assert [t.timestamp_s for t in out] == sorted({t.timestamp_s for t in out})
+    assert Cause.TICK  # (the Cause the service gives them)
