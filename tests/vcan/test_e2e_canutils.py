@@ -314,12 +314,12 @@ def _same(live: Frame, replay: Frame) -> bool:
     return live.key == replay.key
 
 
-def _match(live: list[Frame], replay: list[Frame]) -> tuple[int, list[Frame]] | None:
-    """Live against replay, in order: (live frames matched, replay frames the daemon withheld),
-    or None at the first difference. Only VALID or DEGRADED BRAKE_RATE frames may be missing
-    from live: the ones the daemon did not send because their inputs were older than the
-    stale timeout when they were due (it counts them as late); everything it sent is the
-    replay's frame, byte for byte."""
+def _match_message(live: list[Frame], replay: list[Frame]) -> tuple[int, list[Frame]] | None:
+    """One message's live frames against replay's, in order: (live frames matched, replay
+    frames the daemon withheld), or None at the first difference. Only VALID or DEGRADED
+    BRAKE_RATE frames may be missing from live: the ones the daemon did not send because
+    their inputs were older than the stale timeout when they were due (it counts them as
+    late); everything it sent is the replay's frame, byte for byte."""
     i, withheld = 0, []
     for frame in replay:
         if i < len(live) and _same(live[i], frame):
@@ -331,21 +331,64 @@ def _match(live: list[Frame], replay: list[Frame]) -> tuple[int, list[Frame]] | 
     return i, withheld
 
 
+def _by_message(frames: list[Frame]) -> dict[int, list[Frame]]:
+    out: dict[int, list[Frame]] = {}
+    for frame in frames:
+        out.setdefault(frame.can_id, []).append(frame)
+    return out
+
+
+def _match(live: list[Frame], replay: list[Frame]
+           ) -> tuple[list[Frame], list[Frame], list[Frame]] | None:
+    """Live against replay message by message (:func:`_match_message`): (the live frames
+    matched, the replay frames withheld, the live frames after replay's last), or None.
+
+    Within a message the order is replay's; between messages it may differ: idle, the
+    kernel sends the BRAKE_RATE keep-alives on its own timer while the loop sends the
+    RTRATE_DIAG pages (rtrate.daemon.bcm), and each receiver checks each message's alive
+    counter on its own."""
+    live_by, replay_by = _by_message(live), _by_message(replay)
+    counts: dict[int, int] = {}
+    withheld: list[Frame] = []
+    for can_id in live_by.keys() | replay_by.keys():
+        result = _match_message(live_by.get(can_id, []), replay_by.get(can_id, []))
+        if result is None:
+            return None
+        counts[can_id], held = result
+        withheld += held
+    matched: list[Frame] = []
+    tail: list[Frame] = []
+    for frame in live:
+        if counts.get(frame.can_id, 0) > 0:
+            counts[frame.can_id] -= 1
+            matched.append(frame)
+        else:
+            tail.append(frame)
+    return matched, withheld, tail
+
+
 def _first_difference(live: list[Frame], replay: list[Frame], log: str = "") -> str:
-    """Where :func:`_match` fails: the frames around it on both sides, and the daemon's log."""
-    i = j = 0
-    while j < len(replay):
-        if i < len(live) and _same(live[i], replay[j]):
-            i += 1
-        elif not (replay[j].can_id == RATE_ID and rate_status(replay[j].data) in (VALID, DEGRADED)):
-            break
-        j += 1
-    lo_i, lo_j = max(0, i - 4), max(0, j - 4)
-    return "\n".join(
-        [f"live frame {i} of {len(live)} does not follow replay frame {j} of {len(replay)}:"]
-        + [f"  live   {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in live[lo_i:i + 4]]
-        + [f"  replay {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in replay[lo_j:j + 4]]
-        + ([log] if log else []))
+    """Where :func:`_match` fails: the message, the frames around it on both sides, the log."""
+    live_by, replay_by = _by_message(live), _by_message(replay)
+    for can_id in sorted(live_by.keys() | replay_by.keys()):
+        lives, replays = live_by.get(can_id, []), replay_by.get(can_id, [])
+        if _match_message(lives, replays) is not None:
+            continue
+        i = j = 0
+        while j < len(replays):
+            if i < len(lives) and _same(lives[i], replays[j]):
+                i += 1
+            elif not (can_id == RATE_ID and rate_status(replays[j].data) in (VALID, DEGRADED)):
+                break
+            j += 1
+        lo_i, lo_j = max(0, i - 4), max(0, j - 4)
+        return "\n".join(
+            [(f"{can_id:08X}: live frame {i} of {len(lives)} does not follow replay frame {j} "
+             f"of {len(replays)}:")]
+            + [f"  live   {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in lives[lo_i:i + 4]]
+            + [f"  replay {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in replays[lo_j:j + 4]]
+            + ([log] if log else []))
+    return "no difference"
 
 
 def _losses(live: list[Frame], received: list[Frame], log: str) -> str:
@@ -443,7 +486,7 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     replay = _replay_outputs(received, received_log, start_text, config, live, tmp_path)
     matched = _match(live, replay.frames)
     assert matched is not None, _first_difference(live, replay.frames, log)
-    n, withheld = matched
+    matched_live, withheld, tail = matched
     assert len(withheld) == int(stopped["late"]), (len(withheld), stopped)
     sent = [f for f in replay.frames if f not in withheld]
     # The same, decoded with cantools: values and statuses, frame by frame (DIAG page 4,
@@ -451,12 +494,14 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     def common(frames: list[Frame]) -> list[Frame]:
         return [f for f in frames if not (f.can_id == DIAG_ID and diag_page(f.data) == 4)]
 
-    assert _decode(db, common(live[:n])) == _decode(db, common(sent))
+    def decoded(frames: list[Frame]) -> dict[int, list[dict[str, Any]]]:
+        return {can_id: _decode(db, mine) for can_id, mine in _by_message(common(frames)).items()}
+
+    assert decoded(matched_live) == decoded(sent)
     behind = _last_diag(live, db, 4)
     assert (behind["DIAG_TxLate"], behind["DIAG_RxShed"], behind["DIAG_RxOverflow"]) == (
         int(stopped["late"]) % 250, int(stopped["shed"]) % 64000, 0), (behind, stopped)
 
-    tail = live[n:]
     assert tail and tail[-1].can_id == RATE_ID and rate_status(tail[-1].data) == NOT_AVAILABLE
     assert {rate_status(f.data) for f in tail[:-1] if f.can_id == RATE_ID} == {INVALID_INPUT}
     _check_e2e(live, len(withheld))
@@ -481,7 +526,7 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     bus_rate = ""
     if tx_before is not None and tx_after is not None:
         bus_rate = f"; {(tx_after - tx_before) / play_s:.0f} frames/s on the bus while playing"
-    print(f"\nlive == replay{' under a flood' if with_flood else ''}: {n} frames; "
+    print(f"\nlive == replay{' under a flood' if with_flood else ''}: {len(matched_live)} frames; "
           f"{replay.estimates} BRAKE_RATE estimates for {pd_frames} PD frames ({replay.unpaired} "
           f"unpaired); {len(withheld)} estimates withheld as late; statuses "
           f"{dict(sorted(statuses.items()))}; tail {len(tail)}; pace 1/{SLOWDOWN:g}; "
