@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import math
 import os
 import select
 import socket
@@ -234,6 +235,45 @@ class RawCanSocket:
         return self.parse(ctypes.string_at(batch.headers, count * size),
                           ctypes.string_at(batch.data, count * CANFD_MTU),
                           ctypes.string_at(batch.control, count * _ANC_SIZE))
+
+    def skim(self) -> tuple[int, float, float]:
+        """Empty the queue without making frames: how many it held, and the kernel stamps of
+        the first and the last (NaN when none, or when a message carries no stamp). Never
+        blocks; OSError as :meth:`read_queued` raises it."""
+        batch = self._batch
+        count, first, last = 0, math.nan, math.nan
+        if batch is None:
+            while (frame := self.read_queued()) is not None:
+                first = frame.timestamp_s if count == 0 else first
+                last = frame.timestamp_s
+                count += 1
+            return count, first, last
+        size = ctypes.sizeof(_MMsgHdr)
+        while True:
+            ctypes.memmove(batch.headers, batch.pristine, BATCH_MAX * size)
+            got = _RECVMMSG(self._fd, batch.headers, BATCH_MAX, _DONTWAIT, None)  # type: ignore[misc]
+            if got < 0:
+                code = ctypes.get_errno()
+                if code in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    return count, first, last
+                if code == errno.EINTR:
+                    continue
+                raise OSError(code, os.strerror(code))
+            if got == 0:
+                return count, first, last
+            if count == 0:
+                first = self._stamp_of(batch, 0)
+            last = self._stamp_of(batch, got - 1)
+            count += got
+
+    @staticmethod
+    def _stamp_of(batch: _Batch, i: int) -> float:
+        """The SCM_TIMESTAMPNS stamp of message ``i`` of the last recvmmsg, NaN if none."""
+        control = ctypes.string_at(ctypes.addressof(batch.control) + i * _ANC_SIZE, _ANC_SIZE)
+        stamp_len, level, kind, seconds, nanoseconds, _, _, _, _ = _CTRL.unpack(control)
+        if stamp_len != _STAMP_LEN or level != _SOL_SOCKET or kind != SCM_TIMESTAMPNS:
+            return math.nan
+        return kernel_stamp_s(seconds, nanoseconds)
 
     def parse(self, heads: bytes, data: bytes, control: bytes) -> list[CanFrame]:
         """The frames of a recvmmsg's messages: their headers (struct mmsghdr each), frame

@@ -226,6 +226,19 @@ def test_a_batch_read_gives_what_reads_one_by_one_give(make_bus: Any) -> None:
          for m in sent]
     assert batch.read_many(BATCH_MAX) == []
     assert batch.kernel_drops == alone.kernel_drops == 0
+    # skim: the same queue emptied without frames, its count and first and last stamps
+    skimmer = RawCanSocket(make_bus().socket, "b")
+    for msg in sent:
+        tx.send(msg, timeout=WAIT_S)
+    time.sleep(0.2)  # all queued (a loopback on this host)
+    count, first, last = skimmer.skim()
+    again = []
+    while len(again) < len(sent) and (frame := alone.read(WAIT_S)) is not None:
+        again.append(frame)
+    assert count == len(sent) == len(again)
+    assert (first, last) == (again[0].timestamp_s, again[-1].timestamp_s)
+    assert skimmer.skim() == (0, pytest.approx(float("nan"), nan_ok=True),
+                              pytest.approx(float("nan"), nan_ok=True))
 
 
 def test_a_kernel_job_sends_its_frames_and_stop_counts_what_went_out(
