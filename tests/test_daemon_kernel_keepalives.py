@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from rtrate.daemon.bcm import MAX_FRAMES
 from rtrate.daemon.runtime import Cause
 from rtrate.daemon.service import Service
 from rtrate.pipeline.pipeline import Pipeline
@@ -96,20 +97,19 @@ def test_the_bus_carries_the_same_frames_whoever_sends_the_keepalives(tmp_path: 
     assert bus_traffic(k_medium, cut) == bus_traffic(l_medium, cut)
     assert kernel.stats.tx_frames == len(k_medium.sent) and loop.stats.tx_frames == len(l_medium.sent)
     assert kernel.stats.kernel_keepalives > 150 and loop.stats.kernel_keepalives == 0
-    assert len(fake.jobs) >= 15 and fake.opens == 1
+    assert len(fake.jobs) >= 3 and fake.opens == 1  # a job per idle stretch of up to 2.5 s
     # the kernel sent the idle keep-alives at the times the loop does (due + hold-back)
     k_rate = [t for t, m in k_medium.sent if m.arbitration_id == RATE_ID and t < cut]
     l_rate = [t for t, m in l_medium.sent if m.arbitration_id == RATE_ID and t < cut]
     assert k_rate == pytest.approx(l_rate, abs=1e-6)
-    # RTRATE_DIAG pages in a job's window wait for its end: at most one keep-alive period
+    # and the loop the RTRATE_DIAG pages at theirs: it wakes for them
     k_diag = [t for t, m in k_medium.sent if m.arbitration_id == DIAG_ID and t < cut]
-    l_diag = [t for t, m in l_medium.sent if m.arbitration_id == DIAG_ID][:len(k_diag)]
-    period = kernel.config.timing.keepalive_period_s
-    assert all(0.0 <= a - b <= period + 1e-6 for a, b in zip(k_diag, l_diag, strict=True))
-    assert max(a - b for a, b in zip(k_diag, l_diag, strict=True)) > 0.001
+    l_diag = [t for t, m in l_medium.sent if m.arbitration_id == DIAG_ID and t < cut]
+    assert k_diag == pytest.approx(l_diag, abs=1e-6)
 
 
 def test_idle_the_loop_wakes_once_per_diag_period(tmp_path: Path) -> None:
+    # (for the RTRATE_DIAG pages, the STATUS= line, and a new kernel job every 2.5 s)
     service, medium, _fake, _ = run(tmp_path, [], kernel=True, until=START + 2.0)
     loop, _, _, _ = run(tmp_path, [], kernel=False, until=START + 2.0)
     assert service._steps / 2.0 <= 12.0  # 10 DIAG periods and the STATUS= line, a second
@@ -136,12 +136,13 @@ def test_a_lagging_kernel_timer_changes_the_times_not_the_frames(tmp_path: Path,
     kernel, k_medium, _, k_tap = run(tmp_path, frames, kernel=True, until=until, lag_s=lag_s)
     _, l_medium, _, l_tap = run(tmp_path, frames, kernel=False, until=until)
     assert produced(k_tap, cut) == produced(l_tap, cut)
-    # each message's frames in the same order; the lagging kernel has sent a frame or two
-    # fewer by the cut
+    # each message's frames in the same order; by the cut the lagging kernel has sent up to
+    # a frame fewer per period of lag accumulated over a job (the fake does not learn its
+    # lag as the real sender does)
     k_bus, l_bus = bus_traffic(k_medium, cut), bus_traffic(l_medium, cut)
     for ident in (RATE_ID, DIAG_ID):
         assert k_bus[ident] == l_bus[ident][:len(k_bus[ident])]
-        assert len(l_bus[ident]) - len(k_bus[ident]) <= 2
+        assert len(l_bus[ident]) - len(k_bus[ident]) <= 2 + lag_s * MAX_FRAMES / 0.010
     assert kernel.stats.tx_frames == len(k_medium.sent) and kernel.stats.tx_dropped == 0
 
 

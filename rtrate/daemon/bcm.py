@@ -15,32 +15,37 @@ What this relies on, from the kernel's net/can/bcm.c (Linux 4.x to 6.x):
   the first one included, takes ``count`` down by one.
 * The timer is re-armed from the instant the previous frame went out, so frame j (from 0)
   goes out no earlier than T + j·ival1, T the instant of the TX_SETUP call; the period is
-  stretched by the timer's latency (about 0.4 ms per 10 ms under qemu's emulation).
+  stretched by the timer's latency (about 0.4 ms per 10 ms under qemu's emulation). The
+  sender learns that stretch from the stamps of the frames it hears back (below) and
+  shortens the next job's ival1 by it, so the keep-alives keep their period.
 * ``TX_READ`` answers at once with ``TX_STATUS`` carrying the job's ``count``: the frames
   sent so far are the frames given minus ``count``. ``TX_DELETE`` cancels the timer and
   waits for a running transmission to finish.
 
-Stopping a running job exactly (:meth:`CyclicSender.stop`): TX_READ, then TX_DELETE. A frame
-could go out between the two calls, but not before its earliest time, so when the delete
-returned before T + a·ival1 (a: the frames sent according to the read) the count is exact.
-Otherwise (the timer lags, so this is common under emulation) a CAN_RAW socket on the same
-interface decides: the kernel loops every frame sent back to the host's other sockets, so it
-hears the job's frames (its filter lets them in only while a job runs). Only when that
-socket cannot be read is the stop reported as ambiguous and the frame counted as sent: the
-receivers then see the alive counter step by 2 (one frame lost, still valid, CAN-MATRIX.md)
-if it had not gone out, where counting it as unsent would have sent a repeated counter. On
-a controller that echoes a frame only once it is on the wire, an echo later than
-ECHO_WAIT_S would be taken for a frame not sent.
+Stopping a running job exactly (:meth:`CyclicSender.stop`): TX_READ, then TX_DELETE. The
+count says how many frames the kernel tried to send, and one more may have gone out between
+the two calls, but not before its earliest time (T + a·ival1, a the frames tried). A CAN_RAW
+socket on the same interface decides: the kernel loops every frame sent back to the host's
+other sockets, so it hears the job's frames (its filter lets them in only while a job runs),
+and a frame the kernel could not send (the link went down) is not heard. Only when that
+socket cannot be read is a stop reported as ambiguous and the frame that may have gone out
+counted as sent: the receivers then see the alive counter step by 2 (one frame lost, still
+valid, CAN-MATRIX.md) if it had not, where counting it as unsent would have sent a repeated
+counter. On a controller that echoes a frame only once it is on the wire, an echo later
+than ECHO_WAIT_S is taken for a frame not sent.
 """
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import struct
 import time
 from collections.abc import Callable, Sequence
 from typing import NamedTuple, Protocol
+
+from rtrate.daemon.rawcan import RawCanSocket
 
 MAX_FRAMES = 256  # MAX_NFRAMES in net/can/bcm.c: frames per job
 CAN_EFF_FLAG = 0x80000000
@@ -50,6 +55,7 @@ CAN_SFF_MASK = 0x7FF
 # the longest a stop waits to hear back a frame the kernel may have sent just before it:
 # the loopback is delivered right after the timer's softirq that sent the frame
 ECHO_WAIT_S = 0.002
+SO_TIMESTAMPNS = 35  # asm-generic/socket.h (Python's socket module does not name it)
 # struct bcm_msg_head (linux/can/bcm.h): opcode, flags, count, ival1 and ival2 (struct
 # bcm_timeval: two longs each), can_id, nframes; its frames[] are 8-byte aligned
 _HEAD = struct.Struct("@3I4l2I")
@@ -100,15 +106,21 @@ class CyclicSender:
         self._echo = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
         try:
             self._sock.connect((channel,))
+            self._echo.setblocking(False)
+            self._echo.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            self._heard_frames = RawCanSocket(self._echo, channel)
             self._hear(None)  # nothing until a job runs
             self._echo.bind((channel,))
         except OSError:
             self._sock.close()
             self._echo.close()
             raise
-        self._echo.setblocking(False)
         self._poll = select.poll()
         self._poll.register(self._echo.fileno(), select.POLLIN)
+        # how much the kernel's timer stretches each period (its latency), learnt from the
+        # stamps of the frames heard back; the next job's interval is shortened by as much
+        self.lag_s = 0.0
+        self._interval_s = 0.0
         self._can_id = 0
         self._frames = 0  # frames of the running job; 0: none
         self._started_at = 0.0  # monotonic instant just before its TX_SETUP
@@ -122,7 +134,7 @@ class CyclicSender:
         if self._frames:
             self.stop()
         raw_id = can_id | (CAN_EFF_FLAG if extended else 0)
-        micros = max(1, round(period_s * 1e6))
+        micros = max(1, round((period_s - self.lag_s) * 1e6))
         head = _HEAD.pack(socket.CAN_BCM_TX_SETUP,
                           socket.CAN_BCM_SETTIMER | socket.CAN_BCM_STARTTIMER,
                           len(payloads), micros // 1_000_000, micros % 1_000_000, 0, 0,
@@ -132,6 +144,7 @@ class CyclicSender:
         self._started_at = self._monotonic()
         self._sock.send(head + _PAD + body)
         self._can_id, self._frames, self._period_s = raw_id, len(payloads), period_s
+        self._interval_s = micros / 1e6
 
     def finished(self) -> bool:
         """True when the running job has sent all its frames, or none runs (TX_READ)."""
@@ -140,27 +153,31 @@ class CyclicSender:
     def stop(self) -> Stopped:
         """End the running job; how many of its frames went out (Stopped(0, False) if none).
 
-        The count read before the delete is exact unless a frame could have gone out in
-        between (the delete returned after that frame's earliest time); then the frames
-        heard back decide, after waiting up to ECHO_WAIT_S for one still on its way. Only if
-        none of that can be read is the stop ``ambiguous`` (the frame counted as sent).
+        The count read before the delete says how many the kernel tried to send; one more
+        may have gone out between the read and the delete when that returned after the
+        frame's earliest time. The frames heard back decide (after waiting up to
+        ECHO_WAIT_S for the last ones): a frame the kernel could not send (the link went
+        down) is not heard. Only if the echo socket cannot be read is the stop reported as
+        ``ambiguous`` and the frame that may have gone out counted as sent.
         """
         frames = self._frames
         if not frames:
             return Stopped(0, False)
         self._frames = 0
+        heard = (0, math.nan, math.nan)
         try:
-            sent = frames - self._count_left()
+            tried = frames - self._count_left()
             self._command(socket.CAN_BCM_TX_DELETE)
-            if sent == frames or self._monotonic() < self._started_at + sent * self._period_s:
-                return Stopped(sent, False)
-            # frame number `sent` (from 0) may have gone out between the read and the delete
-            heard = self._heard(sent + 1)
-            if heard is None:
-                return Stopped(sent + 1, True)
-            return Stopped(sent + 1 if heard > sent else sent, False)
+            # frame number `tried` (from 0) may have gone out between the read and the delete
+            maybe = tried < frames and self._monotonic() >= self._started_at + tried * self._interval_s
+            try:
+                heard = self._heard(tried + maybe)
+            except OSError:
+                return Stopped(tried + maybe, maybe)
+            return Stopped(min(heard[0], tried + maybe), False)
         finally:
             self._hear(None)
+            self._learn_lag(*heard)
 
     def close(self) -> None:
         """Stop the job and close the sockets (closing alone would also end the job)."""
@@ -199,28 +216,32 @@ class CyclicSender:
         self._echo.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, rule)
         self._drain()
 
-    def _drain(self) -> int:
-        count = 0
+    def _drain(self) -> None:
         try:
-            while True:
-                self._echo.recv(_FRAME.size, socket.MSG_DONTWAIT)
-                count += 1
-        except BlockingIOError:
-            return count
+            self._heard_frames.skim()
         except OSError:
-            return count
+            pass
 
-    def _heard(self, wanted: int) -> int | None:
-        """How many of the job's frames the echo socket heard, waiting up to ECHO_WAIT_S
-        for ``wanted`` of them; None when it cannot tell."""
-        heard = 0
+    def _heard(self, wanted: int) -> tuple[int, float, float]:
+        """How many of the job's frames the echo socket heard, and the stamps of the first
+        and the last, waiting up to ECHO_WAIT_S for ``wanted`` of them; OSError when it
+        cannot be read."""
+        count, first, last = self._heard_frames.skim()
         deadline = self._monotonic() + ECHO_WAIT_S
-        try:
-            while True:
-                heard += self._drain()
-                left = deadline - self._monotonic()
-                if heard >= wanted or left <= 0.0:
-                    return heard
-                self._poll.poll(left * 1e3)
-        except OSError:
-            return None
+        while count < wanted and (left := deadline - self._monotonic()) > 0.0:
+            self._poll.poll(left * 1e3)
+            more, head, last_more = self._heard_frames.skim()
+            if more:
+                first = head if count == 0 else first
+                count, last = count + more, last_more
+        return count, first, last
+
+    def _learn_lag(self, count: int, first_s: float, last_s: float) -> None:
+        """From the stamps of a job's first and last frames heard back: how much longer than
+        its interval the kernel took per frame; the next job's interval is shortened by that
+        (at most by a fifth of the period)."""
+        if count < 3 or not math.isfinite(last_s - first_s):
+            return
+        per_frame = (last_s - first_s) / (count - 1)
+        lag = per_frame - self._interval_s  # this job's, with its interval
+        self.lag_s = min(max(0.0, 0.5 * (self.lag_s + lag)), 0.2 * self._period_s)

@@ -23,16 +23,15 @@ and logged. None of this happens while the daemon keeps up.
 
 Idle, the kernel sends the keep-alives (``can.kernel_keepalives``, SocketCAN; the CAN_BCM of
 rtrate.daemon.bcm). A tick that emits an idle keep-alive first hands the kernel that one and
-the ones the output clock will emit after it until the next RTRATE_DIAG pages
-(Pipeline.planned_keepalives, the pipeline's own frames), then sleeps until the first
-keep-alive after them is due: one wake-up per DIAG period instead of one per keep-alive.
-The pipeline emits the kernel's frames as usual and _emit skips them (``_owed``); a frame that
-arrives, a reload, a stop or a fault stops the job and settles what it sent (_settle), and
-the pipeline is brought to where the loop's own ticks would have brought it, so the frames
-on the bus and the pipeline's outputs are the same either way (tests/test_daemon_kernel_
-keepalives.py, and on vcan). What changes: the DIAG pages due inside a job's window go out
-when it ends, at most one keep-alive period late, and a keep-alive from the kernel may come
-before a DIAG page the pipeline emitted first (each message keeps its own order).
+the ones the output clock will emit after it for the next 2.5 s (Pipeline.planned_keepalives,
+the pipeline's own frames); the loop then wakes for the RTRATE_DIAG pages and the job's end
+only: about ten wake-ups a second instead of a hundred. The pipeline emits the kernel's
+frames as usual and _emit skips them (``_owed``); a frame that arrives, a reload, a stop or
+a fault stops the job and settles what it sent (_settle), and the pipeline is brought to
+where the loop's own ticks would have brought it, so the frames on the bus and the
+pipeline's outputs are the same either way (tests/test_daemon_kernel_keepalives.py, and on
+vcan). What changes: a keep-alive from the kernel may come before a DIAG page the pipeline
+emitted first (each message keeps its own order), and its timing is the kernel timer's.
 
 Tick rule (why live output equals replay output). A received frame goes to
 ``Pipeline.process``, which first emits the periodic frames due up to the frame's receive
@@ -247,7 +246,7 @@ class Service:
             self._tick()
         else:
             if self._job or self._owed:  # the inputs are back: the loop sends again
-                self._end_job()
+                self._end_job(frame.timestamp_s)
             if self.clock.time() - frame.timestamp_s > DRAIN_AGE_S:
                 self._behind(bus, frame)  # it waited behind others: what is queued, at once
             else:
@@ -262,7 +261,8 @@ class Service:
         # the next periodic frame is emitted by a tick at its due time plus the hold-back;
         # while the kernel sends the keep-alives, the first one after its job
         if self._job:
-            due = self._job_end_due + self.hold_back_s - self.clock.time()
+            due = min(self._job_end_due, self.pipeline.clock.next_diag_s) + self.hold_back_s \
+                - self.clock.time()
             longest = self.timing.kernel_window_s
         else:
             due = self.pipeline.next_due_s() + self.hold_back_s - self.clock.time()
@@ -484,29 +484,26 @@ class Service:
     # -- keep-alives from the kernel (rtrate.daemon.bcm) --------------------------------
     def _arm(self, now: float) -> None:
         """Hand the idle keep-alives to the kernel, from the one this tick (to ``now``) emits
-        to the last one before the next RTRATE_DIAG pages, and sleep until then (_wait_s).
+        on, for ``timing.kernel_job_s`` (at most MAX_FRAMES of them).
 
         Nothing changes on the bus but who sends: the job's frames are the pipeline's own
-        (Pipeline.planned_keepalives), skipped by _emit as the pipeline emits them. The job
-        starts before the tick's pages are sent, so the keep-alive keeps its period whatever
-        they cost, and the tick that ends the job is at the due time of the first keep-alive
-        after it: the pages due in a job's window go out at most one keep-alive period late,
-        with what they would have said. Only one keep-alive may be due by ``now`` (a loop
-        that fell further behind sends them itself), and the job is one of two or more.
+        (Pipeline.planned_keepalives), skipped by _emit as the pipeline emits them. The loop
+        then wakes for the RTRATE_DIAG pages only (_wait_s) and for the job's end, at the due
+        time of the first keep-alive after it. The job starts before the tick's other frames
+        are sent, so the keep-alive keeps its period whatever they cost. Only one keep-alive
+        may be due by ``now`` (a loop that fell further behind sends them itself).
         """
         pipeline, cyclic = self.pipeline, self._cyclic
         if cyclic is None or self._bus is None:
             return
         period = self.config.timing.keepalive_period_s
         skip = len(self._owed)  # the ended job's frames the pipeline has yet to emit
-        diag = pipeline.clock.next_diag_s
-        if diag <= now:  # this tick emits them: the window ends at the next ones
-            diag += self.config.timing.diag_period_s
-        end = min(diag, now + self.timing.kernel_window_s)
-        plan = pipeline.planned_keepalives(
-            min(skip + MAX_FRAMES + 1, skip + int((end - now) / period) + 3))[skip:]
-        if len(plan) < 3 or not plan[0].timestamp_s <= now < plan[1].timestamp_s:
+        probe = pipeline.planned_keepalives(skip + 2)[skip:]  # (cheap, to rule out a tick)
+        if len(probe) < 2 or not probe[0].timestamp_s <= now < probe[1].timestamp_s:
             return
+        end = now + self.timing.kernel_job_s
+        count = min(MAX_FRAMES + 1, int(self.timing.kernel_job_s / period) + 3)
+        plan = pipeline.planned_keepalives(skip + count)[skip:]
         job = [frame for frame in plan[:MAX_FRAMES] if frame.timestamp_s < end]
         if len(job) < 2 or len(job) == len(plan):  # nothing to hand over, or no end to the job
             return
@@ -529,13 +526,14 @@ class Service:
             self._kernel_failed(err)
             return True
 
-    def _end_job(self, catch_up: bool = True) -> None:
+    def _end_job(self, arrived_s: float | None = None, *, catch_up: bool = True) -> None:
         """Stop the kernel's job (if one runs) and bring the pipeline level with what it sent
-        (:meth:`_settle`). ``catch_up`` (a frame arrived, a reload, a stop): the pipeline is
-        advanced as the loop's own ticks would have advanced it by now (each periodic frame
-        at its due time plus the hold-back), so the frame that ended the job comes after what
-        they would have emitted, as without the kernel. A tick that ends the job (``catch_up``
-        False) advances the pipeline itself.
+        (:meth:`_settle`). ``catch_up`` (a frame arrived at ``arrived_s``, its kernel stamp;
+        a reload or a stop: now): the pipeline is advanced as the loop's own ticks would have
+        advanced it by then (each periodic frame at its due time plus the hold-back), so the
+        frame that ended the job comes after what they would have emitted and before what
+        they would not, as without the kernel; and at least over what the kernel sent. A
+        tick that ends the job (``catch_up`` False) advances the pipeline itself.
         """
         if not self._job and not self._owed:
             return
@@ -543,7 +541,7 @@ class Service:
         owed = self._owed
         if not catch_up:
             return
-        upto = self.clock.time() - self.hold_back_s
+        upto = (self.clock.time() if arrived_s is None else arrived_s) - self.hold_back_s
         if owed:
             upto = max(upto, owed[-1].timestamp_s)
         self._emit(self._pipeline_call(lambda p: p.advance(upto)), Cause.TICK)
