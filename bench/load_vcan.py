@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -172,6 +173,53 @@ def run_idle_floor(channel: str, seconds: float) -> int:
     cpu_s = process_cpu_s(os.getpid()) - start_cpu
     print(f"idle-floor {100.0 * cpu_s / (monotonic() - start):.3f}", flush=True)
     return 0
+
+
+def machine_busy_s() -> float:
+    """CPU seconds the whole machine has been busy, all CPUs, processes and kernel alike
+    (/proc/stat: user, nice, system, irq, softirq, steal)."""
+    ticks = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    return (sum(ticks) - ticks[3] - ticks[4]) / os.sysconf("SC_CLK_TCK")
+
+
+class IdleListener:
+    """Hears BRAKE_RATE (and RTRATE_DIAG) without reading them while it listens: the kernel
+    queues the frames with their stamps, so listening costs no wake-up; :meth:`gaps` reads
+    them afterwards."""
+
+    def __init__(self, channel: str) -> None:
+        self.sock = open_raw(channel, [RATE_ID], rcvbuf=1 << 23, timestamps=True)
+
+    def gaps(self) -> tuple[list[float], int]:
+        """The intervals between the BRAKE_RATE frames heard (s), and the kernel's drops."""
+        stamps: list[float] = []
+        drops = 0
+        self.sock.setblocking(False)
+        try:
+            while True:
+                _, ancdata, _, _ = self.sock.recvmsg(CAN_FRAME.size, 64)
+                for level, kind, data in ancdata:
+                    if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL:
+                        drops = int.from_bytes(data[:4], sys.byteorder)
+                    elif level == socket.SOL_SOCKET:
+                        seconds, nanoseconds = TIMESPEC.unpack_from(data)
+                        stamps.append(seconds + nanoseconds * 1e-9)
+        except BlockingIOError:
+            pass
+        finally:
+            self.sock.close()
+        return [b - a for a, b in itertools.pairwise(stamps)], drops
+
+
+def gap_figures(gaps: list[float]) -> str:
+    """p50 / p99 / max of keep-alive gaps, in ms, and how many exceed 12 ms."""
+    if not gaps:
+        return "no keep-alives heard"
+    ordered = sorted(gaps)
+    p99 = ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
+    return (f"keep-alive gaps p50 / p99 / max {ordered[len(ordered) // 2] * 1e3:.2f} / "
+            f"{p99 * 1e3:.2f} / {ordered[-1] * 1e3:.2f} ms, {sum(g > 0.012 for g in gaps)} "
+            f"of {len(gaps)} over 12 ms")
 
 
 def idle_floor_percent(channel: str, seconds: float) -> float:
@@ -447,7 +495,9 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"{total_s:g} s ({args.warmup_s:g} s warm-up); rtrate estimator {args.estimator}",
           flush=True)
     results: list[Result] = []
-    idle_pct = idle_floor = math.nan
+    idle_pct = idle_floor = idle_machine = idle_floor_machine = math.nan
+    idle_gaps: list[float] = []
+    floor_gaps: list[float] = []
     with tempfile.TemporaryDirectory(prefix="rtrate-load-") as tmp_dir:
         tmp = Path(tmp_dir)
         scale = max(1.0, 1000.0 / rate)  # pairing and staleness as at 1 kHz
@@ -464,14 +514,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         finally:
             floor.stop()
         results.append(evaluate("floor", frames, ECHO_ID, args.warmup_s, cpu, seconds))
+        listener = IdleListener(channel)
+        busy0, t0 = machine_busy_s(), time.monotonic()
         idle_floor = idle_floor_percent(channel, args.idle_s)
+        idle_floor_machine = (machine_busy_s() - busy0) / (time.monotonic() - t0) * 100.0
+        floor_gaps, _ = listener.gaps()
 
         daemon = DaemonProcess(config, channel)
         try:
             time.sleep(1.0)
-            cpu0, t0 = process_cpu_s(daemon.pid), time.monotonic()
+            listener = IdleListener(channel)
+            cpu0, busy0, t0 = process_cpu_s(daemon.pid), machine_busy_s(), time.monotonic()
             time.sleep(args.idle_s)
-            idle_pct = (process_cpu_s(daemon.pid) - cpu0) / (time.monotonic() - t0) * 100.0
+            idle_s = time.monotonic() - t0
+            idle_pct = (process_cpu_s(daemon.pid) - cpu0) / idle_s * 100.0
+            idle_machine = (machine_busy_s() - busy0) / idle_s * 100.0
+            idle_gaps, _ = listener.gaps()
             frames, seconds, cpu = play(channel, log, RATE_ID, daemon.pid, tmp, timeout)
         finally:
             daemon.stop()
@@ -494,7 +552,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     floor_r, rt = results
     print(f"\nrtrate idle (no traffic, {args.idle_s:g} s): {idle_pct:.1f} % of one CPU (the idle "
           f"floor, a keep-alive every 10 ms and DIAG every 100 ms from the least Python: "
-          f"{idle_floor:.1f} %); behind: "
+          f"{idle_floor:.1f} %); the whole machine busy meanwhile {idle_machine:.1f} % of one "
+          f"CPU (during the idle floor {idle_floor_machine:.1f} %)\n"
+          f"  rtrate idle {gap_figures(idle_gaps)}; idle floor {gap_figures(floor_gaps)}\n"
+          f"behind: "
           f"kernel drops {rt.behind['kernel_drops']}, shed {rt.behind['shed']}, "
           f"late {rt.behind['late']}")
     ratios = {
@@ -524,6 +585,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                          "p50_us": r.p(50), "p99_us": r.p(99),
                          "behind": r.behind} for r in results],
             "idle_cpu_percent": idle_pct, "idle_floor_cpu_percent": idle_floor,
+            "idle_machine_busy_percent": idle_machine,
+            "idle_floor_machine_busy_percent": idle_floor_machine,
+            "idle_keepalive_gaps_s": sorted(idle_gaps)[-5:],
             "ratios": ratios, "goals": goals}, indent=2))
     return 0
 
