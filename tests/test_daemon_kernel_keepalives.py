@@ -98,6 +98,8 @@ def test_the_bus_carries_the_same_frames_whoever_sends_the_keepalives(tmp_path: 
     assert kernel.stats.tx_frames == len(k_medium.sent) and loop.stats.tx_frames == len(l_medium.sent)
     assert kernel.stats.kernel_keepalives > 150 and loop.stats.kernel_keepalives == 0
     assert len(fake.jobs) >= 3 and fake.opens == 1  # a job per idle stretch of up to 2.5 s
+    # the sender's first job is short (its timer's lag is learnt from it), the next ones long
+    assert len(fake.jobs[0][2]) == 25 and max(len(job[2]) for job in fake.jobs) == 250
     # the kernel sent the idle keep-alives at the times the loop does (due + hold-back)
     k_rate = [t for t, m in k_medium.sent if m.arbitration_id == RATE_ID and t < cut]
     l_rate = [t for t, m in l_medium.sent if m.arbitration_id == RATE_ID and t < cut]

@@ -142,6 +142,7 @@ class Service:
         self._owed: deque[CanFrame] = deque()  # the job's frames the pipeline has not emitted
         self._job_end_due = math.inf  # due time of the first keep-alive after the job
         self._job_end_limit = math.inf  # the latest the loop waits for the job's last frame
+        self._jobs_run = 0  # jobs the open sender ran
         self._started = False
         self._stopped = False
 
@@ -501,8 +502,10 @@ class Service:
         probe = pipeline.planned_keepalives(skip + 2)[skip:]  # (cheap, to rule out a tick)
         if len(probe) < 2 or not probe[0].timestamp_s <= now < probe[1].timestamp_s:
             return
-        end = now + self.timing.kernel_job_s
-        count = min(MAX_FRAMES + 1, int(self.timing.kernel_job_s / period) + 3)
+        # the first job of a sender is short: its timer's lag is learnt at the job's end
+        length = self.timing.kernel_job_s if self._jobs_run else self.timing.kernel_window_s
+        end = now + length
+        count = min(MAX_FRAMES + 1, int(length / period) + 3)
         plan = pipeline.planned_keepalives(skip + count)[skip:]
         job = [frame for frame in plan[:MAX_FRAMES] if frame.timestamp_s < end]
         if len(job) < 2 or len(job) == len(plan):  # nothing to hand over, or no end to the job
@@ -514,6 +517,7 @@ class Service:
             self._kernel_failed(err)
             return
         self._job = job
+        self._jobs_run += 1
         self._owed.extend(job)  # _emit skips the first one in this tick: the kernel sent it
         self._job_end_due = plan[len(job)].timestamp_s
         self._job_end_limit = self._job_end_due + period
@@ -624,6 +628,7 @@ class Service:
             return
         try:
             self._cyclic = self._cyclic_factory(self.settings.channel, self.clock.monotonic)
+            self._jobs_run = 0
         except OSError as err:
             self._throttle.log("kernel-open", self.clock.monotonic(), logging.WARNING,
                                "keep-alives from the kernel are not available on %s (%s): the "
