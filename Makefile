@@ -40,6 +40,8 @@ bench-vcan: $(STAMP)
 	$(VCAN_PY) bench/load_vcan.py --estimator kalman --sensor-rate 1000 --other-rate 5000
 	$(VCAN_PY) bench/profile_vcan.py --estimator kalman --sensor-rate 500 --other-rate 2500
 	$(VCAN_PY) bench/backlog_read.py
+	$(VCAN_PY) bench/idle_profile.py
+	$(VCAN_PY) bench/idle_profile.py --loop-keepalives
 	$(VCAN_PY) bench/pipeline_cost.py
 
 # The live main job: the daemon on python-can's virtual bus fed by a simulated sensor
