@@ -19,6 +19,7 @@ import argparse
 import collections
 import functools
 import itertools
+import socket
 import sys
 import tempfile
 import threading
@@ -38,6 +39,7 @@ from rtrate.daemon.service import Service
 from rtrate.pipeline import pipeline
 from tests.support.fakes import RATE_ID, write_config
 
+SO_RCVBUFFORCE = 33  # asm-generic/socket.h
 TIMED = (
     (service.Service, ("step", "_tick", "_arm", "_end_job", "_job_finished", "_emit",
                        "_housekeeping", "_wait_s")),
@@ -81,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
                                           interface="socketcan", extra=extra))
         ebs = can.Bus(interface="socketcan", channel=args.channel, ignore_config=True,
                       can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
+        try:  # room for every frame heard while it is not read (root: beyond rmem_max)
+            ebs.socket.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 1 << 23)
+        except OSError:
+            ebs.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 23)
         daemon = Service(config)
         thread = threading.Thread(target=daemon.run, daemon=True)
         thread.start()

@@ -520,7 +520,9 @@ class Service:
         self._jobs_run += 1
         self._owed.extend(job)  # _emit skips the first one in this tick: the kernel sent it
         self._job_end_due = plan[len(job)].timestamp_s
-        self._job_end_limit = self._job_end_due + period
+        # how long the loop waits for a lagging timer's last frame: a period, and 5 % of the
+        # job (the lag a sender's first job has not learnt yet: 0.4 ms a period in the guest)
+        self._job_end_limit = self._job_end_due + period + 0.05 * (self._job_end_due - now)
 
     def _job_finished(self) -> bool:
         """The kernel has sent every frame of its job (True also when it cannot tell)."""
