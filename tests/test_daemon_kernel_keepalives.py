@@ -30,7 +30,7 @@ from tests.support.fakes import (
 )
 from tests.synth import T0, stream
 
-KERNEL_OFF = {"kernel_keepalives: true": "kernel_keepalives: false"}
+KERNEL_ON = {"kernel_keepalives: false": "kernel_keepalives: true"}  # (opt-in)
 
 
 def traffic() -> list[CanFrame]:
@@ -49,7 +49,7 @@ def run(tmp_path: Path, frames: list[CanFrame], *, kernel: bool, until: float,
     """The service on a scripted SocketCAN bus, with (or without) the fake kernel."""
     sub = tmp_path / ("kernel" if kernel else "loop")
     sub.mkdir(exist_ok=True)
-    config = make_config(sub, "can9", interface="socketcan", extra=None if kernel else KERNEL_OFF)
+    config = make_config(sub, "can9", interface="socketcan", extra=KERNEL_ON if kernel else None)
     clock = FakeClock(base=START)
     medium = Medium(clock)
     medium.deliver(frames, delay_s=delay_s)
@@ -114,7 +114,7 @@ def test_idle_the_loop_wakes_once_per_diag_period(tmp_path: Path) -> None:
     # (for the RTRATE_DIAG pages, the STATUS= line, and a new kernel job every 2.5 s)
     service, medium, _fake, _ = run(tmp_path, [], kernel=True, until=START + 2.0)
     loop, _, _, _ = run(tmp_path, [], kernel=False, until=START + 2.0)
-    assert service._steps / 2.0 <= 12.0  # 10 DIAG periods and the STATUS= line, a second
+    assert service._steps / 2.0 <= 14.0  # 10 DIAG periods, the STATUS= line, 2 jobs, a second
     assert loop._steps / 2.0 >= 100.0  # a keep-alive every 10 ms
     rate = [t for t, m in medium.sent if m.arbitration_id == RATE_ID][:-1]  # (the stop's last)
     gaps = [b - a for a, b in itertools.pairwise(rate)]
@@ -163,7 +163,7 @@ def test_a_frame_queued_late_behind_a_kernel_keepalive_comes_after_it_as_with_th
 
 def test_without_the_kernel_sender_the_loop_sends_the_keepalives(tmp_path: Path,
                                                                  caplog: pytest.LogCaptureFixture) -> None:
-    config = make_config(tmp_path, "can9", interface="socketcan")
+    config = make_config(tmp_path, "can9", interface="socketcan", extra=KERNEL_ON)
     clock = FakeClock(base=START)
     medium = Medium(clock)
 
@@ -179,7 +179,7 @@ def test_without_the_kernel_sender_the_loop_sends_the_keepalives(tmp_path: Path,
 
 def test_a_failing_kernel_job_hands_the_keepalives_back_to_the_loop(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    config = make_config(tmp_path, "can9", interface="socketcan")
+    config = make_config(tmp_path, "can9", interface="socketcan", extra=KERNEL_ON)
     clock = FakeClock(base=START)
     medium = Medium(clock)
     fake = FakeKernel(medium)
@@ -192,8 +192,8 @@ def test_a_failing_kernel_job_hands_the_keepalives_back_to_the_loop(
     assert "keep-alives from the kernel failed" in caplog.text
 
 
-def test_other_interfaces_and_a_config_that_says_no_never_use_the_kernel(tmp_path: Path) -> None:
-    for interface, extra in (("virtual", None), ("socketcan", KERNEL_OFF)):
+def test_other_interfaces_and_the_default_config_never_use_the_kernel(tmp_path: Path) -> None:
+    for interface, extra in (("virtual", KERNEL_ON), ("socketcan", None)):
         sub = tmp_path / interface
         sub.mkdir()
         config = make_config(sub, "can9", interface=interface, extra=extra)
@@ -208,7 +208,7 @@ def test_other_interfaces_and_a_config_that_says_no_never_use_the_kernel(tmp_pat
 
 
 def test_stop_reload_and_bus_faults_end_the_kernel_job(tmp_path: Path) -> None:
-    config = make_config(tmp_path, "can9", interface="socketcan")
+    config = make_config(tmp_path, "can9", interface="socketcan", extra=KERNEL_ON)
     clock = FakeClock(base=START)
     medium = Medium(clock)
     fake = FakeKernel(medium)

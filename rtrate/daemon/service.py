@@ -143,6 +143,8 @@ class Service:
         self._job_end_due = math.inf  # due time of the first keep-alive after the job
         self._job_end_limit = math.inf  # the latest the loop waits for the job's last frame
         self._jobs_run = 0  # jobs the open sender ran
+        self._kernel_late = False  # the running job's last frame was not out at its end
+        self._job_hold_until = -math.inf  # past the job's end: no tick before this
         self._started = False
         self._stopped = False
 
@@ -262,8 +264,11 @@ class Service:
         # the next periodic frame is emitted by a tick at its due time plus the hold-back;
         # while the kernel sends the keep-alives, the first one after its job
         if self._job:
-            due = min(self._job_end_due, self.pipeline.clock.next_diag_s) + self.hold_back_s \
-                - self.clock.time()
+            now = self.clock.time()
+            end = max(self._job_end_due, self._job_hold_until)
+            if now - self.hold_back_s < self._job_end_due:  # the job runs: DIAG pages, or its end
+                end = min(end, self.pipeline.clock.next_diag_s)
+            due = end + self.hold_back_s - now
             longest = self.timing.kernel_window_s
         else:
             due = self.pipeline.next_due_s() + self.hold_back_s - self.clock.time()
@@ -372,10 +377,17 @@ class Service:
     def _tick(self) -> None:
         now = self.clock.time() - self.hold_back_s
         if self._job and now >= self._job_end_due:  # the kernel's job should be done
+            if now < self._job_hold_until:
+                return
             if now < self._job_end_limit and not self._job_finished():
                 # its timer lags (by its latency each period): wait for its last frame, so
                 # that the next keep-alive comes after it
-                self._job_end_due = now + KERNEL_POLL_S
+                self._job_hold_until = now + KERNEL_POLL_S
+                self._kernel_late = True
+                return
+            if self._kernel_late:  # its last frame went out just now: the next one a period on
+                self._kernel_late = False
+                self._job_hold_until = now + self.config.timing.keepalive_period_s - KERNEL_POLL_S
                 return
             self._end_job(catch_up=False)
         ref = self._ref_t
@@ -518,6 +530,8 @@ class Service:
             return
         self._job = job
         self._jobs_run += 1
+        self._job_hold_until = -math.inf
+        self._kernel_late = False
         self._owed.extend(job)  # _emit skips the first one in this tick: the kernel sent it
         self._job_end_due = plan[len(job)].timestamp_s
         # how long the loop waits for a lagging timer's last frame: a period, and 5 % of the

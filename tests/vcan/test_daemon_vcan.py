@@ -81,8 +81,9 @@ def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT
         time.sleep(0.01)
 
 
-def _service(tmp_path: Path, channel: str, recorder: Recorder) -> Service:
-    cfg = write_config(tmp_path / "rtrate.yaml", channel, interface="socketcan")
+def _service(tmp_path: Path, channel: str, recorder: Recorder, *, kernel: bool = False) -> Service:
+    extra = {"kernel_keepalives: false": "kernel_keepalives: true"} if kernel else None
+    cfg = write_config(tmp_path / "rtrate.yaml", channel, interface="socketcan", extra=extra)
     return Service(load_config(cfg), tap=recorder)
 
 
@@ -278,7 +279,7 @@ def test_idle_keepalives_from_the_kernel_are_the_pipelines_with_counters_in_step
     BRAKE_RATE frame the pipeline produced, once, in order, whoever sent it, and idle most
     of them from the kernel."""
     recorder = Recorder()
-    service = _service(tmp_path, vcan_channel, recorder)
+    service = _service(tmp_path, vcan_channel, recorder, kernel=True)
     ebs = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
     tx = make_bus()
     frames = stream(0.1, lambda t: 150.0 + 400.0 * t, lambda t: 1.0)
