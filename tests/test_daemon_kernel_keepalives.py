@@ -248,3 +248,33 @@ def test_planned_keepalives_are_what_advance_emits_and_change_nothing(tmp_path: 
     assert {pipeline.describe_rate_frame(f.data)[2] for f in out} == {RateStatus.INVALID_INPUT}
     assert [t.timestamp_s for t in out] == sorted({t.timestamp_s for t in out})
     assert Cause.TICK  # (the Cause the service gives them)
+
+
+def test_a_pipeline_failure_or_a_handover_out_of_step_stops_the_kernel_job(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    config = make_config(tmp_path, "can9", interface="socketcan", extra=KERNEL_ON)
+    clock = FakeClock(base=START)
+    medium = Medium(clock)
+    fake = FakeKernel(medium)
+    service = Service(config, clock=clock, bus_factory=medium.factory, cyclic_factory=fake.factory)
+    service.start()
+    run_until(service, clock, START + 0.15)
+    assert fake.running
+    # the pipeline fails in a tick: rebuilt, and the old one's keep-alives stop with it
+    failing = service.pipeline
+
+    def broken(t_s: float) -> list[CanFrame]:
+        raise RuntimeError("estimator bug")
+
+    monkeypatch.setattr(failing, "advance", broken)
+    run_until(service, clock, START + 0.3)
+    assert service.pipeline is not failing and service.stats.pipeline_errors == 1
+    assert "pipeline failed" in caplog.text
+    # the new pipeline's keep-alives go to the kernel again; a frame it did not plan ends it
+    run_until(service, clock, START + 0.45)
+    assert fake.running and service._owed
+    wrong = service._owed[0]._replace(data=bytes(8))
+    service._emit([wrong], Cause.TICK)
+    assert not fake.running and not service._owed
+    assert "handover out of step" in caplog.text
+    assert medium.sent_frames(RATE_ID)[-1].data == bytes(8)  # sent by the loop instead
