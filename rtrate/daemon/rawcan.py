@@ -219,22 +219,26 @@ class RawCanSocket:
             while len(frames) < limit and (frame := self.read_queued()) is not None:
                 frames.append(frame)
             return frames
-        limit = min(limit, BATCH_MAX)
-        size = ctypes.sizeof(_MMsgHdr)
+        count = self._receive(batch, min(limit, BATCH_MAX))
+        if not count:
+            return []
+        return self.parse(ctypes.string_at(batch.headers, count * ctypes.sizeof(_MMsgHdr)),
+                          ctypes.string_at(batch.data, count * CANFD_MTU),
+                          ctypes.string_at(batch.control, count * _ANC_SIZE))
+
+    def _receive(self, batch: _Batch, limit: int) -> int:
+        """One recvmmsg of up to ``limit`` queued messages into ``batch``; 0 when none."""
         # the kernel wrote the lengths and flags of the headers it used: back to the buffers'
-        ctypes.memmove(batch.headers, batch.pristine, limit * size)
+        ctypes.memmove(batch.headers, batch.pristine, limit * ctypes.sizeof(_MMsgHdr))
         while True:
             count = _RECVMMSG(self._fd, batch.headers, limit, _DONTWAIT, None)  # type: ignore[misc]
             if count >= 0:
-                break
+                return int(count)
             code = ctypes.get_errno()
             if code in (errno.EAGAIN, errno.EWOULDBLOCK):
-                return []
+                return 0
             if code != errno.EINTR:
                 raise OSError(code, os.strerror(code))
-        return self.parse(ctypes.string_at(batch.headers, count * size),
-                          ctypes.string_at(batch.data, count * CANFD_MTU),
-                          ctypes.string_at(batch.control, count * _ANC_SIZE))
 
     def skim(self) -> tuple[int, float, float]:
         """Empty the queue without making frames: how many it held, and the kernel stamps of
@@ -248,23 +252,12 @@ class RawCanSocket:
                 last = frame.timestamp_s
                 count += 1
             return count, first, last
-        size = ctypes.sizeof(_MMsgHdr)
-        while True:
-            ctypes.memmove(batch.headers, batch.pristine, BATCH_MAX * size)
-            got = _RECVMMSG(self._fd, batch.headers, BATCH_MAX, _DONTWAIT, None)  # type: ignore[misc]
-            if got < 0:
-                code = ctypes.get_errno()
-                if code in (errno.EAGAIN, errno.EWOULDBLOCK):
-                    return count, first, last
-                if code == errno.EINTR:
-                    continue
-                raise OSError(code, os.strerror(code))
-            if got == 0:
-                return count, first, last
+        while got := self._receive(batch, BATCH_MAX):
             if count == 0:
                 first = self._stamp_of(batch, 0)
             last = self._stamp_of(batch, got - 1)
             count += got
+        return count, first, last
 
     @staticmethod
     def _stamp_of(batch: _Batch, i: int) -> float:

@@ -583,8 +583,7 @@ class Service:
         if not job:
             return
         emitted = len(job) - len(owed)
-        self._job = []
-        self._job_end_due = math.inf
+        self._forget_job()
         sent, ambiguous, failure = emitted, False, None
         if cyclic is not None:
             try:
@@ -631,11 +630,16 @@ class Service:
     def _abandon_job(self) -> None:
         """Stop the kernel's job without settling what it sent (its pipeline is gone)."""
         self._owed.clear()
-        if self._job and self._cyclic is not None:
+        running, cyclic = bool(self._job), self._cyclic
+        self._forget_job()
+        if running and cyclic is not None:
             try:
-                self._cyclic.stop()
+                cyclic.stop()
             except OSError as err:
                 self._kernel_failed(err)
+
+    def _forget_job(self) -> None:
+        """No job runs from here on (what it sent is the caller's to settle)."""
         self._job = []
         self._job_end_due = math.inf
 
