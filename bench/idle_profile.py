@@ -41,9 +41,9 @@ from tests.support.fakes import RATE_ID, write_config
 
 SO_RCVBUFFORCE = 33  # asm-generic/socket.h
 TIMED = (
-    (service.Service, ("step", "_tick", "_arm", "_end_job", "_job_finished", "_emit",
+    (service.Service, ("step", "_tick", "_arm", "_steer", "_end_job", "_emit",
                        "_housekeeping", "_wait_s")),
-    (bcm.CyclicSender, ("start", "stop", "finished")),
+    (bcm.CyclicSender, ("start", "steer", "stop")),
     (pipeline.Pipeline, ("advance", "planned_keepalives")),
 )
 
@@ -100,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         elapsed = time.monotonic() - start
         cpu, steps = time.process_time() - cpu0, daemon._steps - steps0
         figures, counts = dict(spent), dict(calls)
+        sender = daemon._cyclic  # (closed with the bus at the stop)
         daemon.control.request_stop("done")
         thread.join(10.0)
         heard = []
@@ -107,10 +108,13 @@ def main(argv: list[str] | None = None) -> int:
             heard.append(msg.timestamp)
         ebs.shutdown()
     mode = "the loop" if args.loop_keepalives else "the kernel"
+    steering = ("" if not isinstance(sender, bcm.CyclicSender) else
+                f"; timer latency learnt {1e3 * sender.lag_s:.3f} ms per period, "
+                f"{sender.steers} interval changes")
     print(f"idle {args.seconds:g} s on {args.channel}, keep-alives from {mode}: process CPU "
           f"{100 * cpu / elapsed:.1f} % of one CPU, {steps / elapsed:.1f} wake-ups/s; kernel "
           f"keep-alives {daemon.stats.kernel_keepalives}, ambiguous stops "
-          f"{daemon.stats.kernel_ambiguous}")
+          f"{daemon.stats.kernel_ambiguous}{steering}")
     print("| function | ms CPU per s | calls per s | µs per call |\n|---|---|---|---|")
     for name, seconds in sorted(figures.items(), key=lambda item: -item[1]):
         print(f"| {name} | {1e3 * seconds / elapsed:.2f} | {counts[name] / elapsed:.1f} | "

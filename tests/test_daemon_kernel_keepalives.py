@@ -11,7 +11,6 @@ from pathlib import Path
 
 import pytest
 
-from rtrate.daemon.bcm import MAX_FRAMES
 from rtrate.daemon.runtime import Cause
 from rtrate.daemon.service import Service
 from rtrate.pipeline.pipeline import Pipeline
@@ -97,9 +96,11 @@ def test_the_bus_carries_the_same_frames_whoever_sends_the_keepalives(tmp_path: 
     assert bus_traffic(k_medium, cut) == bus_traffic(l_medium, cut)
     assert kernel.stats.tx_frames == len(k_medium.sent) and loop.stats.tx_frames == len(l_medium.sent)
     assert kernel.stats.kernel_keepalives > 150 and loop.stats.kernel_keepalives == 0
-    assert len(fake.jobs) >= 3 and fake.opens == 1  # a job per idle stretch of up to 2.5 s
-    # the sender's first job is short (its timer's lag is learnt from it), the next ones long
-    assert len(fake.jobs[0][2]) == 25 and max(len(job[2]) for job in fake.jobs) == 250
+    # a job per idle stretch, each cycling through the sixteen alive counters; steered at
+    # the loop's wake-ups
+    assert len(fake.jobs) == 4 and fake.opens == 1 and fake.steers > 20
+    assert all(len(payloads) == 16 for _, _, payloads in fake.jobs)
+    assert all(len(set(payloads)) == 16 for _, _, payloads in fake.jobs)
     # the kernel sent the idle keep-alives at the times the loop does (due + hold-back)
     k_rate = [t for t, m in k_medium.sent if m.arbitration_id == RATE_ID and t < cut]
     l_rate = [t for t, m in l_medium.sent if m.arbitration_id == RATE_ID and t < cut]
@@ -111,10 +112,10 @@ def test_the_bus_carries_the_same_frames_whoever_sends_the_keepalives(tmp_path: 
 
 
 def test_idle_the_loop_wakes_once_per_diag_period(tmp_path: Path) -> None:
-    # (for the RTRATE_DIAG pages, the STATUS= line, and a new kernel job every 2.5 s)
-    service, medium, _fake, _ = run(tmp_path, [], kernel=True, until=START + 2.0)
+    # (for the RTRATE_DIAG pages and the STATUS= line; one kernel job all along)
+    service, medium, fake, _ = run(tmp_path, [], kernel=True, until=START + 2.0)
     loop, _, _, _ = run(tmp_path, [], kernel=False, until=START + 2.0)
-    assert service._steps / 2.0 <= 14.0  # 10 DIAG periods, the STATUS= line, 2 jobs, a second
+    assert service._steps / 2.0 <= 12.0 and len(fake.jobs) == 1  # 10 DIAG periods, STATUS=
     assert loop._steps / 2.0 >= 100.0  # a keep-alive every 10 ms
     rate = [t for t, m in medium.sent if m.arbitration_id == RATE_ID][:-1]  # (the stop's last)
     gaps = [b - a for a, b in itertools.pairwise(rate)]
@@ -139,12 +140,14 @@ def test_a_lagging_kernel_timer_changes_the_times_not_the_frames(tmp_path: Path,
     _, l_medium, _, l_tap = run(tmp_path, frames, kernel=False, until=until)
     assert produced(k_tap, cut) == produced(l_tap, cut)
     # each message's frames in the same order; by the cut the lagging kernel has sent up to
-    # a frame fewer per period of lag accumulated over a job (the fake does not learn its
-    # lag as the real sender does)
+    # as many frames fewer as its lag accumulated over the last idle stretch (0.75 s; the
+    # fake does not steer its timer as the real sender does), and what it had not sent
+    # when a frame arrived went out from the loop then
     k_bus, l_bus = bus_traffic(k_medium, cut), bus_traffic(l_medium, cut)
+    behind = 0.75 / 0.010 - 0.75 / (0.010 + lag_s)
     for ident in (RATE_ID, DIAG_ID):
         assert k_bus[ident] == l_bus[ident][:len(k_bus[ident])]
-        assert len(l_bus[ident]) - len(k_bus[ident]) <= 2 + lag_s * MAX_FRAMES / 0.010
+        assert len(l_bus[ident]) - len(k_bus[ident]) <= 2 + behind
     assert kernel.stats.tx_frames == len(k_medium.sent) and kernel.stats.tx_dropped == 0
 
 
@@ -272,9 +275,9 @@ def test_a_pipeline_failure_or_a_handover_out_of_step_stops_the_kernel_job(
     assert "pipeline failed" in caplog.text
     # the new pipeline's keep-alives go to the kernel again; a frame it did not plan ends it
     run_until(service, clock, START + 0.45)
-    assert fake.running and service._owed
-    wrong = service._owed[0]._replace(data=bytes(8))
+    assert fake.running and service._cycle
+    wrong = service.pipeline.planned_keepalives(1)[0]._replace(data=bytes(8))
     service._emit([wrong], Cause.TICK)
-    assert not fake.running and not service._owed
+    assert not fake.running and not service._cycle
     assert "handover out of step" in caplog.text
     assert medium.sent_frames(RATE_ID)[-1].data == bytes(8)  # sent by the loop instead

@@ -1,38 +1,38 @@
-"""Keep-alives from the kernel while the inputs are idle: one CAN_BCM transmit job at a time.
+"""Keep-alives from the kernel while the inputs are idle: one cyclic CAN_BCM transmit job.
 
 Idle, the daemon's outputs are a BRAKE_RATE keep-alive every 10 ms and the RTRATE_DIAG
 pages every 100 ms. Waking every 10 ms to send a keep-alive costs more CPU than the idle
 budget on a gateway-class core (bench/README.md, "Idle"). SocketCAN's broadcast manager
-(CAN_BCM) sends a sequence of frames from a kernel timer, so the loop hands it the
-keep-alives its output clock will emit until the next DIAG page (they differ in their alive
-counter and CRC: one frame each) and sleeps until then (rtrate.daemon.service).
+(CAN_BCM) sends a sequence of frames from a kernel timer, cycling through it. Idle, the
+keep-alives differ only in their alive counter (4 bits) and CRC, so sixteen frames repeat
+for as long as the silence lasts: the loop hands them to the kernel once, at the first idle
+keep-alive, and the job runs until a frame arrives (rtrate.daemon.service). There is no
+job's end to hand over, so the kernel's timer alone sets the keep-alives' period.
 
 What this relies on, from the kernel's net/can/bcm.c (Linux 4.x to 6.x):
 
-* ``TX_SETUP`` with ``SETTIMER | STARTTIMER`` sends the job's first frame at once
-  (STARTTIMER implies TX_ANNOUNCE), then the next one every ``ival1`` while ``count`` is
-  above zero; with ``ival2`` zero the job ends after ``count`` frames. Each transmission,
-  the first one included, takes ``count`` down by one.
-* The timer is re-armed from the instant the previous frame went out, so frame j (from 0)
-  goes out no earlier than T + j·ival1, T the instant of the TX_SETUP call; the period is
-  stretched by the timer's latency (about 0.4 ms per 10 ms under qemu's emulation). The
-  sender learns that stretch from the stamps of the frames it hears back (below) and
-  shortens the next job's ival1 by it, so the keep-alives keep their period.
-* ``TX_READ`` answers at once with ``TX_STATUS`` carrying the job's ``count``: the frames
-  sent so far are the frames given minus ``count``. ``TX_DELETE`` cancels the timer and
-  waits for a running transmission to finish.
+* ``TX_SETUP`` with ``SETTIMER | STARTTIMER``, ``count`` 0 and an ``ival2`` sends the
+  job's first frame at once (STARTTIMER implies TX_ANNOUNCE), then the next one every
+  ``ival2``, from the first again after the last, until ``TX_DELETE``.
+* The timer is re-armed from the instant its handler runs, so each period is stretched by
+  the timer's latency (about 0.4 ms per 10 ms under qemu's emulation). The sender hears
+  its frames back (below) and steers (:meth:`CyclicSender.steer`): it holds frame j at
+  the first frame's time + j·period by shortening ``ival2`` by the latency it measured
+  and by a share of the phase error. A ``TX_SETUP`` of the running job with ``SETTIMER``
+  but not STARTTIMER, and the same number of frames, changes the interval from the next
+  frame on without restarting the timer or the sequence.
+* ``TX_DELETE`` cancels the timer and waits for a running transmission to finish.
 
-Stopping a running job exactly (:meth:`CyclicSender.stop`): TX_READ, then TX_DELETE. The
-count says how many frames the kernel tried to send, and one more may have gone out between
-the two calls, but not before its earliest time (T + a·ival1, a the frames tried). A CAN_RAW
-socket on the same interface decides: the kernel loops every frame sent back to the host's
-other sockets, so it hears the job's frames (its filter lets them in only while a job runs),
-and a frame the kernel could not send (the link went down) is not heard. Only when that
-socket cannot be read is a stop reported as ambiguous and the frame that may have gone out
-counted as sent: the receivers then see the alive counter step by 2 (one frame lost, still
-valid, CAN-MATRIX.md) if it had not, where counting it as unsent would have sent a repeated
-counter. On a controller that echoes a frame only once it is on the wire, an echo later
-than ECHO_WAIT_S is taken for a frame not sent.
+Counting what a job sent (:meth:`CyclicSender.stop`): a CAN_RAW socket on the same
+interface hears the job's frames (the kernel loops every frame sent back to the host's
+other sockets; its filter lets them in only while a job runs); a frame the kernel could
+not send (the link went down) is not heard. After the delete, a frame sent just before it
+may not have been looped back yet: when one was due, the stop waits up to ECHO_WAIT_S for
+it. Only when that socket cannot be read is a stop reported as ambiguous, with the frame
+that may have gone out counted as sent: the receivers then see the alive counter step by
+2 (one frame lost, still valid, CAN-MATRIX.md) if it had not, where counting it as unsent
+would have sent a repeated counter. On a controller that echoes a frame only once it is on
+the wire, an echo later than ECHO_WAIT_S is taken for a frame not sent.
 """
 
 from __future__ import annotations
@@ -55,6 +55,13 @@ CAN_SFF_MASK = 0x7FF
 # the longest a stop waits to hear back a frame the kernel may have sent just before it:
 # the loopback is delivered right after the timer's softirq that sent the frame
 ECHO_WAIT_S = 0.002
+# a frame is taken as possibly sent from this long before its earliest time (the stamp of
+# the frame before it is taken a little after the timer's handler ran)
+DUE_MARGIN_S = 0.0005
+STEER_PERIOD_S = 0.2  # how often a running job is re-timed (at the loop's wake-ups)
+FIRST_STEER_S = 0.05  # the first time, this soon after the start: its latency is learnt then
+STEER_FRAMES = 20  # a phase error is taken out over this many frames
+STEER_STEP_S = 2e-6  # a smaller change of the interval is not worth a TX_SETUP
 SO_TIMESTAMPNS = 35  # asm-generic/socket.h (Python's socket module does not name it)
 # struct bcm_msg_head (linux/can/bcm.h): opcode, flags, count, ival1 and ival2 (struct
 # bcm_timeval: two longs each), can_id, nframes; its frames[] are 8-byte aligned
@@ -62,31 +69,31 @@ _HEAD = struct.Struct("@3I4l2I")
 _HEAD_SIZE = (_HEAD.size + 7) & ~7
 _PAD = bytes(_HEAD_SIZE - _HEAD.size)
 _FRAME = struct.Struct("=IB3x8s")  # struct can_frame
-_COUNT = struct.Struct("@3I")  # opcode, flags, count of a TX_STATUS reply
 _RULE = struct.Struct("=II")  # struct can_filter: can_id, can_mask
 
 
 class Stopped(NamedTuple):
-    """What a stopped job sent: its first ``sent`` frames; ``ambiguous``: one of them
-    (the last) may not have gone out (see the module docstring)."""
+    """What a stopped job sent: its first ``sent`` frames (counting on from the first of
+    its sequence after the last); ``ambiguous``: one of them (the last) may not have gone
+    out (see the module docstring)."""
 
     sent: int
     ambiguous: bool
 
 
 class Cyclic(Protocol):
-    """A kernel sender of frame sequences (:class:`CyclicSender`; a fake in the tests)."""
+    """A kernel sender of a cyclic frame sequence (:class:`CyclicSender`; a fake in the tests)."""
 
     def start(self, can_id: int, extended: bool, payloads: Sequence[bytes], period_s: float) -> None:
-        """Send ``payloads[0]`` now and the next one every ``period_s``, then stop."""
+        """Send ``payloads[0]`` now and the next one every ``period_s``, cycling, until stopped."""
         ...
 
-    def finished(self) -> bool:
-        """True when the job has sent all its frames (or there is none)."""
+    def steer(self) -> None:
+        """Hold the running job to its period (cheap; the loop calls it when it wakes)."""
         ...
 
     def stop(self) -> Stopped:
-        """End the job (if one runs); how many of its frames went out."""
+        """End the job (if one runs); how many frames it sent."""
         ...
 
     def close(self) -> None:
@@ -95,13 +102,23 @@ class Cyclic(Protocol):
 
 
 class CyclicSender:
-    """One CAN_BCM socket on ``channel`` running at most one transmit job, and a CAN_RAW
-    socket that hears the job's frames (the kernel loops every frame sent back to the other
-    sockets of the host) to settle a stop the count alone cannot; OSError when the kernel
-    has no CAN_BCM (``EPROTONOSUPPORT``) or the interface is gone (``ENODEV``)."""
+    """One CAN_BCM socket on ``channel`` running at most one cyclic transmit job, and a
+    CAN_RAW socket that hears the job's frames (the kernel loops every frame sent back to
+    the other sockets of the host) to count them and to steer the job's timer; OSError when
+    the kernel has no CAN_BCM (``EPROTONOSUPPORT``) or the interface is gone (``ENODEV``).
 
-    def __init__(self, channel: str, monotonic: Callable[[], float] = time.monotonic) -> None:
+    Steering: with frame j heard at s_j and the first at s_0, the phase error is
+    e = s_j − (s_0 + j·T) (T the period), the latency λ the mean interval since the last
+    steer minus the interval set, and the interval set next  ival = T − λ − e/STEER_FRAMES,
+    kept within [T/2, T]: a drift of λ is taken out, and the error over STEER_FRAMES frames
+    (a steer's worth).
+    """
+
+    def __init__(self, channel: str, monotonic: Callable[[], float] = time.monotonic,
+                 wall: Callable[[], float] = time.time) -> None:
+        """``wall``: the clock of the kernel's receive stamps (CLOCK_REALTIME)."""
         self._monotonic = monotonic
+        self._wall = wall
         self._sock = socket.socket(socket.AF_CAN, socket.SOCK_DGRAM, socket.CAN_BCM)
         self._echo = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
         try:
@@ -118,94 +135,121 @@ class CyclicSender:
         self._poll = select.poll()
         self._poll.register(self._echo.fileno(), select.POLLIN)
         # how much the kernel's timer stretches each period (its latency), learnt from the
-        # stamps of the frames heard back; the next job's interval is shortened by as much
+        # stamps of the frames heard back; kept from job to job
         self.lag_s = 0.0
-        self._interval_s = 0.0
-        self._can_id = 0
-        self._frames = 0  # frames of the running job; 0: none
-        self._started_at = 0.0  # monotonic instant just before its TX_SETUP
+        self._lag_learnt = False
+        self.steers = 0  # interval changes made (TX_SETUP of the running job)
+        self._running = False
+        self._raw_id = 0
+        self._body = b""  # the running job's frames, as TX_SETUP gave them
+        self._nframes = 0
         self._period_s = 0.0
+        self._interval_s = 0.0  # the interval the kernel runs the job with now
+        self._started_wall = math.nan
+        self._heard = 0  # frames of the running job heard back
+        self._first_s = math.nan  # the stamps of its first and of its last heard frame
+        self._last_s = math.nan
+        self._steered = (0, math.nan)  # (frames heard, last stamp) at the last steer
+        self._steer_at = math.inf
+
+    @property
+    def running(self) -> bool:
+        """True while a job runs."""
+        return self._running
 
     def start(self, can_id: int, extended: bool, payloads: Sequence[bytes], period_s: float) -> None:
-        """Send ``payloads[0]`` now and the next one every ``period_s`` (8-byte payloads at
-        most, 1 to MAX_FRAMES of them); a running job is stopped first (:meth:`stop`)."""
+        """Send ``payloads[0]`` now and the next one every ``period_s``, from the first again
+        after the last, until :meth:`stop` (8-byte payloads at most, 1 to MAX_FRAMES of
+        them); a running job is stopped first."""
         if not 1 <= len(payloads) <= MAX_FRAMES:
             raise ValueError(f"a job has 1 to {MAX_FRAMES} frames, not {len(payloads)}")
-        if self._frames:
+        if self._running:
             self.stop()
         raw_id = can_id | (CAN_EFF_FLAG if extended else 0)
-        micros = max(1, round((period_s - self.lag_s) * 1e6))
-        head = _HEAD.pack(socket.CAN_BCM_TX_SETUP,
-                          socket.CAN_BCM_SETTIMER | socket.CAN_BCM_STARTTIMER,
-                          len(payloads), micros // 1_000_000, micros % 1_000_000, 0, 0,
-                          raw_id, len(payloads))
-        body = b"".join(_FRAME.pack(raw_id, len(data), data) for data in payloads)
+        self._raw_id, self._nframes, self._period_s = raw_id, len(payloads), period_s
+        self._body = b"".join(_FRAME.pack(raw_id, len(data), data) for data in payloads)
         self._hear(raw_id)
-        self._started_at = self._monotonic()
-        self._sock.send(head + _PAD + body)
-        self._can_id, self._frames, self._period_s = raw_id, len(payloads), period_s
-        self._interval_s = micros / 1e6
+        self._heard, self._first_s, self._last_s = 0, math.nan, math.nan
+        self._steered = (0, math.nan)
+        self._started_wall = self._wall()
+        self._setup(socket.CAN_BCM_SETTIMER | socket.CAN_BCM_STARTTIMER, period_s - self.lag_s)
+        self._running = True
+        self._steer_at = self._monotonic() + FIRST_STEER_S
 
-    def finished(self) -> bool:
-        """True when the running job has sent all its frames, or none runs (TX_READ)."""
-        return not self._frames or self._count_left() == 0
+    def steer(self) -> None:
+        """Every STEER_PERIOD_S (else nothing): count the frames heard since the last time
+        and re-time the job (see the class docstring). OSError as the sockets report it."""
+        now = self._monotonic()
+        if now < self._steer_at:  # (also when no job runs: then it is inf)
+            return
+        self._steer_at = now + STEER_PERIOD_S
+        self._listen()
+        if self._heard < 2:
+            return
+        period, j, last = self._period_s, self._heard - 1, self._last_s
+        before, before_s = self._steered if self._steered[0] else (0, self._first_s)
+        if j - before >= 3 and math.isfinite(last - before_s):
+            # λ = mean interval since the last steer (or the first frame) − the interval the
+            # kernel had
+            lag = (last - before_s) / (j - before) - self._interval_s
+            lag = lag if not self._lag_learnt else 0.5 * (self.lag_s + lag)
+            self.lag_s = min(max(0.0, lag), 0.2 * period)
+            self._lag_learnt = True
+        self._steered = (j, last)
+        error = last - (self._first_s + j * period)
+        if not math.isfinite(error):
+            return
+        # ival = T − λ − e/STEER_FRAMES, within [T/2, T]
+        interval = min(max(period - self.lag_s - error / STEER_FRAMES, 0.5 * period), period)
+        if abs(interval - self._interval_s) >= STEER_STEP_S:
+            self._setup(socket.CAN_BCM_SETTIMER, interval)
+            self.steers += 1
 
     def stop(self) -> Stopped:
-        """End the running job; how many of its frames went out (Stopped(0, False) if none).
+        """End the running job; how many frames it sent (Stopped(0, False) if none ran).
 
-        The count read before the delete says how many the kernel tried to send; one more
-        may have gone out between the read and the delete when that returned after the
-        frame's earliest time. The frames heard back decide (after waiting up to
-        ECHO_WAIT_S for the last ones): a frame the kernel could not send (the link went
-        down) is not heard. Only if the echo socket cannot be read is the stop reported as
-        ``ambiguous`` and the frame that may have gone out counted as sent.
+        The frames heard back count, after waiting up to ECHO_WAIT_S for one that may have
+        gone out just before the delete (one was due: the last heard + the interval). Only
+        if the echo socket cannot be read is the stop ``ambiguous``, that frame counted as
+        sent.
         """
-        frames = self._frames
-        if not frames:
+        if not self._running:
             return Stopped(0, False)
-        self._frames = 0
-        heard = (0, math.nan, math.nan)
+        self._running = False
+        self._steer_at = math.inf
         try:
-            tried = frames - self._count_left()
             self._command(socket.CAN_BCM_TX_DELETE)
-            # frame number `tried` (from 0) may have gone out between the read and the delete
-            maybe = tried < frames and self._monotonic() >= self._started_at + tried * self._interval_s
+            deleted = self._wall()
             try:
-                heard = self._heard(tried + maybe)
+                self._listen()
+                if self._due_by(deleted):
+                    self._await_one()
             except OSError:
-                return Stopped(tried + maybe, maybe)
-            return Stopped(min(heard[0], tried + maybe), False)
+                maybe = self._due_by(deleted)
+                return Stopped(self._heard + maybe, maybe)
+            return Stopped(self._heard, False)
         finally:
             self._hear(None)
-            self._learn_lag(*heard)
 
     def close(self) -> None:
         """Stop the job and close the sockets (closing alone would also end the job)."""
         try:
-            if self._frames:
+            if self._running:
                 self.stop()
         finally:
             self._sock.close()
             self._echo.close()
 
-    def _count_left(self) -> int:
-        """The running job's ``count`` (frames not yet sent), by TX_READ. A link that went
-        down leaves its error on the socket, reported once by the next receive: read twice."""
-        for attempt in (1, 2):
-            self._command(socket.CAN_BCM_TX_READ)
-            try:
-                reply = self._sock.recv(_HEAD_SIZE + MAX_FRAMES * _FRAME.size, socket.MSG_DONTWAIT)
-            except OSError:
-                if attempt == 2:
-                    raise
-                continue
-            opcode, _, count = _COUNT.unpack_from(reply)
-            if opcode == socket.CAN_BCM_TX_STATUS:
-                return int(count)
-        raise OSError(f"CAN_BCM answered TX_READ with opcode {opcode}, not TX_STATUS")
+    def _setup(self, flags: int, interval_s: float) -> None:
+        """TX_SETUP of the job's frames with ``flags``, count 0, ival2 ``interval_s``."""
+        micros = max(1, round(interval_s * 1e6))
+        head = _HEAD.pack(socket.CAN_BCM_TX_SETUP, flags, 0, 0, 0,
+                          micros // 1_000_000, micros % 1_000_000, self._raw_id, self._nframes)
+        self._sock.send(head + _PAD + self._body)
+        self._interval_s = micros / 1e6
 
     def _command(self, opcode: int) -> None:
-        self._sock.send(_HEAD.pack(opcode, 0, 0, 0, 0, 0, 0, self._can_id, 0) + _PAD)
+        self._sock.send(_HEAD.pack(opcode, 0, 0, 0, 0, 0, 0, self._raw_id, 0) + _PAD)
 
     def _hear(self, raw_id: int | None) -> None:
         """Let the echo socket hear ``raw_id`` (None: nothing) and empty its queue."""
@@ -214,34 +258,30 @@ class CyclicSender:
             mask = CAN_SFF_MASK | CAN_EFF_FLAG | CAN_RTR_FLAG
         rule = b"" if raw_id is None else _RULE.pack(raw_id, mask)
         self._echo.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, rule)
-        self._drain()
-
-    def _drain(self) -> None:
         try:
             self._heard_frames.skim()
         except OSError:
             pass
 
-    def _heard(self, wanted: int) -> tuple[int, float, float]:
-        """How many of the job's frames the echo socket heard, and the stamps of the first
-        and the last, waiting up to ECHO_WAIT_S for ``wanted`` of them; OSError when it
-        cannot be read."""
+    def _listen(self) -> None:
+        """Count the job's frames heard back since the last call; OSError when the echo
+        socket cannot be read."""
         count, first, last = self._heard_frames.skim()
-        deadline = self._monotonic() + ECHO_WAIT_S
-        while count < wanted and (left := deadline - self._monotonic()) > 0.0:
-            self._poll.poll(left * 1e3)
-            more, head, last_more = self._heard_frames.skim()
-            if more:
-                first = head if count == 0 else first
-                count, last = count + more, last_more
-        return count, first, last
+        if count:
+            if self._heard == 0:
+                self._first_s = first
+            self._heard += count
+            self._last_s = last
 
-    def _learn_lag(self, count: int, first_s: float, last_s: float) -> None:
-        """From the stamps of a job's first and last frames heard back: how much longer than
-        its interval the kernel took per frame; the next job's interval is shortened by that
-        (at most by a fifth of the period)."""
-        if count < 3 or not math.isfinite(last_s - first_s):
-            return
-        per_frame = (last_s - first_s) / (count - 1)
-        lag = per_frame - self._interval_s  # this job's, with its interval
-        self.lag_s = min(max(0.0, 0.5 * (self.lag_s + lag)), 0.2 * self._period_s)
+    def _due_by(self, t_s: float) -> bool:
+        """A frame after the last one heard may have gone out by ``t_s`` (wall clock)."""
+        since = self._last_s if self._heard else self._started_wall - self._interval_s
+        return t_s >= since + self._interval_s - DUE_MARGIN_S
+
+    def _await_one(self) -> None:
+        """Wait up to ECHO_WAIT_S for one more frame heard back."""
+        heard = self._heard
+        deadline = self._monotonic() + ECHO_WAIT_S
+        while self._heard == heard and (left := deadline - self._monotonic()) > 0.0:
+            self._poll.poll(left * 1e3)
+            self._listen()

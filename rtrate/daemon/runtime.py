@@ -73,10 +73,8 @@ class LoopTiming:
     max_wait_s: float = 0.05
     # While the kernel sends the idle keep-alives (rtrate.daemon.bcm), the loop sleeps until
     # the next RTRATE_DIAG pages are due, at most this long: it bounds the reaction to
-    # signals then. Each job of the kernel's lasts about kernel_job_s (at most 256 frames);
-    # a sender's first, kernel_window_s: its timer's lag is learnt from it.
+    # signals then.
     kernel_window_s: float = 0.25
-    kernel_job_s: float = 2.5
     status_period_s: float = 1.0
     backoff_initial_s: float = 0.1
     backoff_max_s: float = 2.0

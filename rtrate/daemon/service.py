@@ -23,15 +23,18 @@ and logged. None of this happens while the daemon keeps up.
 
 Idle, the kernel sends the keep-alives (``can.kernel_keepalives``, SocketCAN; the CAN_BCM of
 rtrate.daemon.bcm). A tick that emits an idle keep-alive first hands the kernel that one and
-the ones the output clock will emit after it for the next 2.5 s (Pipeline.planned_keepalives,
-the pipeline's own frames); the loop then wakes for the RTRATE_DIAG pages and the job's end
-only: about ten wake-ups a second instead of a hundred. The pipeline emits the kernel's
-frames as usual and _emit skips them (``_owed``); a frame that arrives, a reload, a stop or
-a fault stops the job and settles what it sent (_settle), and the pipeline is brought to
-where the loop's own ticks would have brought it, so the frames on the bus and the
-pipeline's outputs are the same either way (tests/test_daemon_kernel_keepalives.py, and on
-vcan). What changes: a keep-alive from the kernel may come before a DIAG page the pipeline
-emitted first (each message keeps its own order), and its timing is the kernel timer's.
+the fifteen the output clock will emit after it (Pipeline.planned_keepalives, the
+pipeline's own frames): idle they differ only in the 4-bit alive counter, so the kernel
+cycles through the sixteen for as long as the silence lasts. The loop then wakes for the
+RTRATE_DIAG pages only (about ten wake-ups a second instead of a hundred), and at each
+wake-up the sender holds the kernel's timer to the period (CyclicSender.steer). The
+pipeline emits the kernel's frames as usual and _emit skips them (the job's sequence, then
+``_owed``); a frame that arrives, a reload, a stop or a fault stops the job and settles
+what it sent (_settle), and the pipeline is brought to where the loop's own ticks would
+have brought it, so the frames on the bus and the pipeline's outputs are the same either
+way (tests/test_daemon_kernel_keepalives.py, and on vcan). What changes: a keep-alive from
+the kernel may come before a DIAG page the pipeline emitted first (each message keeps its
+own order), and its timing is the kernel timer's.
 
 Tick rule (why live output equals replay output). A received frame goes to
 ``Pipeline.process``, which first emits the periodic frames due up to the frame's receive
@@ -49,7 +52,6 @@ output clock instead of emitting a burst of back-dated frames.
 from __future__ import annotations
 
 import logging
-import math
 import sys
 import threading
 from collections import deque
@@ -59,7 +61,7 @@ from pathlib import Path
 import can
 
 from rtrate.config.model import Config
-from rtrate.daemon.bcm import MAX_FRAMES, Cyclic, CyclicSender
+from rtrate.daemon.bcm import Cyclic, CyclicSender
 from rtrate.daemon.bus import (
     SYS_CLASS_NET,
     BusFactory,
@@ -86,7 +88,8 @@ log = logging.getLogger("rtrate.daemon")
 DRAIN_AGE_S = 0.001
 MAX_BATCH = 64
 CyclicFactory = Callable[[str, Callable[[], float]], Cyclic]  # (channel, monotonic clock)
-KERNEL_POLL_S = 0.0005  # how often the loop looks whether a lagging kernel job has ended
+# the idle keep-alives the kernel cycles through: one per value of the 4-bit alive counter
+KERNEL_CYCLE = 16
 
 
 class Service:
@@ -138,13 +141,10 @@ class Service:
         self._reload_result: tuple[Config, Pipeline] | BaseException | None = None
         self._cyclic_factory = cyclic_factory
         self._cyclic: Cyclic | None = None  # the kernel's keep-alive sender while the bus is up
-        self._job: list[CanFrame] = []  # the keep-alives of its running job ([]: none)
-        self._owed: deque[CanFrame] = deque()  # the job's frames the pipeline has not emitted
-        self._job_end_due = math.inf  # due time of the first keep-alive after the job
-        self._job_end_limit = math.inf  # the latest the loop waits for the job's last frame
-        self._jobs_run = 0  # jobs the open sender ran
-        self._kernel_late = False  # the running job's last frame was not out at its end
-        self._job_hold_until = -math.inf  # past the job's end: no tick before this
+        self._cycle: list[bytes] = []  # the payloads its running job cycles through ([]: none)
+        self._cycle_emitted = 0  # the job's frames the pipeline has emitted so far
+        # frames a stopped job sent that the pipeline has yet to emit
+        self._owed: deque[CanFrame] = deque()
         self._started = False
         self._stopped = False
 
@@ -210,7 +210,7 @@ class Service:
         self._stopped = True
         self.notifier.stopping()
         try:
-            self._end_job()
+            self._end_job(self.clock.time() - self.hold_back_s)
             self._close_cyclic()
             if self._bus is not None and self._started:
                 now = self.clock.time()
@@ -248,8 +248,8 @@ class Service:
         if frame is None:
             self._tick()
         else:
-            if self._job or self._owed:  # the inputs are back: the loop sends again
-                self._end_job(frame.timestamp_s)
+            if self._cycle or self._owed:  # the inputs are back: the loop sends again
+                self._end_job(frame.timestamp_s - self.hold_back_s)
             if self.clock.time() - frame.timestamp_s > DRAIN_AGE_S:
                 self._behind(bus, frame)  # it waited behind others: what is queued, at once
             else:
@@ -262,13 +262,9 @@ class Service:
     def _wait_s(self) -> float:
         """How long the receive may block: until the next deadline, at most max_wait_s."""
         # the next periodic frame is emitted by a tick at its due time plus the hold-back;
-        # while the kernel sends the keep-alives, the first one after its job
-        if self._job:
-            now = self.clock.time()
-            end = max(self._job_end_due, self._job_hold_until)
-            if now - self.hold_back_s < self._job_end_due:  # the job runs: DIAG pages, or its end
-                end = min(end, self.pipeline.clock.next_diag_s)
-            due = end + self.hold_back_s - now
+        # while the kernel sends the keep-alives, the next RTRATE_DIAG pages
+        if self._cycle:
+            due = self.pipeline.clock.next_diag_s + self.hold_back_s - self.clock.time()
             longest = self.timing.kernel_window_s
         else:
             due = self.pipeline.next_due_s() + self.hold_back_s - self.clock.time()
@@ -376,22 +372,13 @@ class Service:
 
     def _tick(self) -> None:
         now = self.clock.time() - self.hold_back_s
-        if self._job and now >= self._job_end_due:  # the kernel's job should be done
-            if now < self._job_hold_until:
-                return
-            if now < self._job_end_limit and not self._job_finished():
-                # its timer lags (by its latency each period): wait for its last frame, so
-                # that the next keep-alive comes after it
-                self._job_hold_until = now + KERNEL_POLL_S
-                self._kernel_late = True
-                return
-            if self._kernel_late:  # its last frame went out just now: the next one a period on
-                self._kernel_late = False
-                self._job_hold_until = now + self.config.timing.keepalive_period_s - KERNEL_POLL_S
-                return
-            self._end_job(catch_up=False)
+        jump_s = self.config.timing.timestamp_jump_s
+        if self._cycle and abs(now - self._ref_t) > jump_s:
+            # a stalled loop or a clock step: the pipeline takes over what the kernel sent
+            # meanwhile, not more (a step forward would be a burst of back-dated frames)
+            self._end_job(None)
         ref = self._ref_t
-        if abs(now - ref) > self.config.timing.timestamp_jump_s:
+        if abs(now - ref) > jump_s:
             self._throttle.log("clock-jump", self.clock.monotonic(), logging.WARNING,
                                "receive clock moved %+.3f s between ticks (clock step or stalled "
                                "loop); inputs treated as stale, output clock restarted", now - ref)
@@ -399,7 +386,9 @@ class Service:
             out = self._pipeline_call(lambda p: p.advance(stale_t) + p.start(now))
             self._ref_t = now
         else:
-            if self._cyclic is not None and not self._job:
+            if self._cycle:
+                self._steer()
+            elif self._cyclic is not None:
                 self._arm(now)
             out = self._pipeline_call(lambda p: p.advance(now))
             self._ref_t = max(ref, now)
@@ -447,16 +436,21 @@ class Service:
         for index, frame in enumerate(frames):
             if tap is not None:
                 pair = pipeline.measured_of(frame) if measured is None else measured[index]
-            if owed and frame.arbitration_id == rate_id:
-                if frame.data == owed[0].data:  # the kernel sent it (rtrate.daemon.bcm)
-                    owed.popleft()
+            if frame.arbitration_id == rate_id and (owed or self._cycle):
+                cycle = self._cycle
+                expected = owed[0].data if owed else cycle[self._cycle_emitted % len(cycle)]
+                if frame.data == expected:  # the kernel sent it (rtrate.daemon.bcm)
+                    if owed:
+                        owed.popleft()
+                    else:
+                        self._cycle_emitted += 1
                     self.stats.tx_frames += 1
                     self.stats.kernel_keepalives += 1
                     self.last_rate_frame = frame
                     if tap is not None:
                         tap.on_output(pipeline, frame, True, cause, pair)
                     continue
-                self._kernel_mismatch(frame, owed[0])
+                self._kernel_mismatch(frame, expected)
             if frame.timestamp_s < oldest_fresh and pipeline.carries_estimate(frame):
                 late.append(frame)  # never an old input published as valid
                 if tap is not None:
@@ -497,75 +491,64 @@ class Service:
     # -- keep-alives from the kernel (rtrate.daemon.bcm) --------------------------------
     def _arm(self, now: float) -> None:
         """Hand the idle keep-alives to the kernel, from the one this tick (to ``now``) emits
-        on, for ``timing.kernel_job_s`` (at most MAX_FRAMES of them).
+        on: that one and the next KERNEL_CYCLE − 1, which the kernel cycles through until
+        the job is stopped (idle they differ only in their alive counter).
 
         Nothing changes on the bus but who sends: the job's frames are the pipeline's own
         (Pipeline.planned_keepalives), skipped by _emit as the pipeline emits them. The loop
-        then wakes for the RTRATE_DIAG pages only (_wait_s) and for the job's end, at the due
-        time of the first keep-alive after it. The job starts before the tick's other frames
-        are sent, so the keep-alive keeps its period whatever they cost. Only one keep-alive
-        may be due by ``now`` (a loop that fell further behind sends them itself).
+        then wakes for the RTRATE_DIAG pages only (_wait_s). The job starts before the tick's
+        other frames are sent, so the keep-alive keeps its period whatever they cost. Only
+        one keep-alive may be due by ``now`` (a loop that fell further behind sends them
+        itself).
         """
         pipeline, cyclic = self.pipeline, self._cyclic
         if cyclic is None or self._bus is None:
             return
-        period = self.config.timing.keepalive_period_s
-        skip = len(self._owed)  # the ended job's frames the pipeline has yet to emit
+        skip = len(self._owed)  # a stopped job's frames the pipeline has yet to emit
         probe = pipeline.planned_keepalives(skip + 2)[skip:]  # (cheap, to rule out a tick)
         if len(probe) < 2 or not probe[0].timestamp_s <= now < probe[1].timestamp_s:
             return
-        # the first job of a sender is short: its timer's lag is learnt at the job's end
-        length = self.timing.kernel_job_s if self._jobs_run else self.timing.kernel_window_s
-        end = now + length
-        count = min(MAX_FRAMES + 1, int(length / period) + 3)
-        plan = pipeline.planned_keepalives(skip + count)[skip:]
-        job = [frame for frame in plan[:MAX_FRAMES] if frame.timestamp_s < end]
-        if len(job) < 2 or len(job) == len(plan):  # nothing to hand over, or no end to the job
-            return
+        cycle = [frame.data for frame in pipeline.planned_keepalives(skip + KERNEL_CYCLE)[skip:]]
         try:
-            cyclic.start(pipeline.rate_frame_id, pipeline.rate_frame_extended,
-                         [frame.data for frame in job], period)
+            cyclic.start(pipeline.rate_frame_id, pipeline.rate_frame_extended, cycle,
+                         self.config.timing.keepalive_period_s)
         except OSError as err:
             self._kernel_failed(err)
             return
-        self._job = job
-        self._jobs_run += 1
-        self._job_hold_until = -math.inf
-        self._kernel_late = False
-        self._owed.extend(job)  # _emit skips the first one in this tick: the kernel sent it
-        self._job_end_due = plan[len(job)].timestamp_s
-        # how long the loop waits for a lagging timer's last frame: a period, and 5 % of the
-        # job (the lag a sender's first job has not learnt yet: 0.4 ms a period in the guest)
-        self._job_end_limit = self._job_end_due + period + 0.05 * (self._job_end_due - now)
+        self._cycle = cycle  # _emit skips the first one in this tick: the kernel sent it
+        self._cycle_emitted = 0
 
-    def _job_finished(self) -> bool:
-        """The kernel has sent every frame of its job (True also when it cannot tell)."""
+    def _steer(self) -> None:
+        """Let the sender hold the kernel's timer to the keep-alive period."""
+        cyclic = self._cyclic
+        if cyclic is None:
+            return
         try:
-            return self._cyclic is None or self._cyclic.finished()
+            cyclic.steer()
         except OSError as err:
             self._kernel_failed(err)
-            return True
 
-    def _end_job(self, arrived_s: float | None = None, *, catch_up: bool = True) -> None:
-        """Stop the kernel's job (if one runs) and bring the pipeline level with what it sent
-        (:meth:`_settle`). ``catch_up`` (a frame arrived at ``arrived_s``, its kernel stamp;
-        a reload or a stop: now): the pipeline is advanced as the loop's own ticks would have
-        advanced it by then (each periodic frame at its due time plus the hold-back), so the
-        frame that ended the job comes after what they would have emitted and before what
-        they would not, as without the kernel; and at least over what the kernel sent. A
-        tick that ends the job (``catch_up`` False) advances the pipeline itself.
+    def _end_job(self, upto_s: float | None) -> None:
+        """Stop the kernel's job (if one runs), bring the pipeline level with what it sent
+        (:meth:`_settle`), and advance it to ``upto_s`` (a frame arrived: its kernel stamp
+        minus the hold-back; a reload or a stop: now minus the hold-back; None: only over
+        what the kernel sent). The pipeline so goes where the loop's own ticks would have
+        taken it by then (each periodic frame at its due time plus the hold-back): the frame
+        that ended the job comes after what they would have emitted and before what they
+        would not, as without the kernel; and at least over what the kernel sent.
         """
-        if not self._job and not self._owed:
+        if not self._cycle and not self._owed:
             return
         self._settle(self._cyclic)
         owed = self._owed
-        if not catch_up:
-            return
-        upto = (self.clock.time() if arrived_s is None else arrived_s) - self.hold_back_s
+        upto = upto_s
         if owed:
-            upto = max(upto, owed[-1].timestamp_s)
-        self._emit(self._pipeline_call(lambda p: p.advance(upto)), Cause.TICK)
-        self._ref_t = max(self._ref_t, upto)
+            upto = owed[-1].timestamp_s if upto is None else max(upto, owed[-1].timestamp_s)
+        if upto is None:
+            return
+        target = upto
+        self._emit(self._pipeline_call(lambda p: p.advance(target)), Cause.TICK)
+        self._ref_t = max(self._ref_t, target)
         if owed:
             log.error("the pipeline did not emit the %d keep-alives the kernel sent ahead of "
                       "it; the alive counter on the bus is ahead by as many", len(owed))
@@ -576,13 +559,14 @@ class Service:
 
         The pipeline emitted the job's first ``emitted`` frames, the kernel sent ``sent``.
         Fewer sent (the kernel's timer lagged the output clock): the rest go out now, late
-        (a keep-alive claims nothing about the inputs). More sent: ``_owed`` keeps those the
-        pipeline has yet to emit, and _emit counts them as the kernel's when it does.
+        (a keep-alive claims nothing about the inputs). More sent: ``_owed`` gets those the
+        pipeline has yet to emit (its planned keep-alives), and _emit counts them as the
+        kernel's when it does.
         """
-        job, owed = self._job, self._owed
-        if not job:
+        cycle = self._cycle
+        if not cycle:
             return
-        emitted = len(job) - len(owed)
+        emitted = self._cycle_emitted
         self._forget_job()
         sent, ambiguous, failure = emitted, False, None
         if cyclic is not None:
@@ -595,12 +579,19 @@ class Service:
             self._throttle.log("kernel-stop", self.clock.monotonic(), logging.INFO,
                                "stopped the kernel's keep-alives at the instant one was due: "
                                "counted as sent (%d such stops)", self.stats.kernel_ambiguous)
-        if sent < emitted:
-            owed.clear()
-            for frame in job[sent:emitted]:
-                self._send_late(frame)
-        while len(owed) > max(0, sent - emitted):
-            owed.pop()
+        pipeline = self.pipeline
+        for index in range(sent, emitted):
+            self._send_late(CanFrame(self.clock.time(), pipeline.rate_frame_id,
+                                     cycle[index % len(cycle)], pipeline.rate_frame_extended,
+                                     pipeline.channel))
+        if sent > emitted:
+            owed = self._owed
+            ahead = pipeline.planned_keepalives(len(owed) + sent - emitted)[len(owed):]
+            if [frame.data for frame in ahead] == [cycle[i % len(cycle)] for i in range(emitted, sent)]:
+                owed.extend(ahead)
+            else:  # (the pipeline's idle keep-alives changed under a running job: a bug)
+                log.error("the kernel sent %d keep-alives the pipeline does not plan; the alive "
+                          "counter on the bus is ahead by as many", sent - emitted)
         if failure is not None:
             self._kernel_failed(failure)
 
@@ -619,18 +610,18 @@ class Service:
             self.stats.tx_dropped += 1
             self.pipeline.note_tx_dropped()
 
-    def _kernel_mismatch(self, frame: CanFrame, expected: CanFrame) -> None:
+    def _kernel_mismatch(self, frame: CanFrame, expected: bytes) -> None:
         """The pipeline emitted a BRAKE_RATE frame other than the kernel's next one (a bug):
         stop the kernel's job; the loop sends from here on."""
         log.error("kernel keep-alive handover out of step: the pipeline emitted %s at %.6f, the "
-                  "kernel has %s for %.6f; the kernel's job is stopped", frame.data.hex(),
-                  frame.timestamp_s, expected.data.hex(), expected.timestamp_s)
+                  "kernel has %s; the kernel's job is stopped", frame.data.hex(),
+                  frame.timestamp_s, expected.hex())
         self._abandon_job()
 
     def _abandon_job(self) -> None:
         """Stop the kernel's job without settling what it sent (its pipeline is gone)."""
         self._owed.clear()
-        running, cyclic = bool(self._job), self._cyclic
+        running, cyclic = bool(self._cycle), self._cyclic
         self._forget_job()
         if running and cyclic is not None:
             try:
@@ -640,15 +631,14 @@ class Service:
 
     def _forget_job(self) -> None:
         """No job runs from here on (what it sent is the caller's to settle)."""
-        self._job = []
-        self._job_end_due = math.inf
+        self._cycle = []
+        self._cycle_emitted = 0
 
     def _open_cyclic(self) -> None:
         if not self.settings.kernel_keepalives or self._cyclic is not None:
             return
         try:
             self._cyclic = self._cyclic_factory(self.settings.channel, self.clock.monotonic)
-            self._jobs_run = 0
         except OSError as err:
             self._throttle.log("kernel-open", self.clock.monotonic(), logging.WARNING,
                                "keep-alives from the kernel are not available on %s (%s): the "
@@ -824,7 +814,7 @@ class Service:
         settings = BusSettings.from_config(config, sensor_ids(pipeline))
         new_bus: LiveBus | None = None
         reopen = settings != self.settings
-        self._end_job()  # the running pipeline's keep-alives: settled before it goes
+        self._end_job(self.clock.time() - self.hold_back_s)  # settled before the pipeline goes
         if reopen:
             try:
                 new_bus = self._open(settings)

@@ -8,6 +8,7 @@ and every ``ScriptedBus`` the daemon opens is a view on it. Nothing waits in rea
 
 from __future__ import annotations
 
+import bisect
 import uuid
 from collections import deque
 from collections.abc import Iterable
@@ -142,13 +143,15 @@ class ScriptedBus(can.BusABC):
 
 class FakeKernel:
     """The kernel's CAN_BCM sender (rtrate.daemon.bcm.Cyclic) on a :class:`Medium`: frame j of
-    a job goes out at its start + j·(period + ``lag_s``) on the fake clock, and lands in
-    ``medium.sent`` at that time once the job is stopped or :meth:`flush` is called."""
+    a job (payload j modulo the job's frames) goes out at its start + j·(period + ``lag_s``)
+    on the fake clock, and lands in ``medium.sent`` at that time once the job is stopped or
+    :meth:`flush` is called. It does not steer (the real sender holds its period on vcan)."""
 
     def __init__(self, medium: Medium, lag_s: float = 0.0) -> None:
         self.medium = medium
         self.lag_s = lag_s
         self.opens = 0
+        self.steers = 0  # steer() calls while a job ran
         self.jobs: list[tuple[float, int, list[bytes]]] = []  # (start, can id, payloads)
         self.fail_start: BaseException | None = None
         self._job: tuple[float, int, bool, list[bytes], float] | None = None
@@ -169,6 +172,11 @@ class FakeKernel:
         self.jobs.append((self.medium.clock.t, can_id, list(payloads)))
         self.flush()  # the first frame goes out at once
 
+    def steer(self) -> None:
+        if self._job is not None:
+            self.steers += 1
+            self.flush()
+
     def stop(self) -> Any:
         from rtrate.daemon.bcm import Stopped
 
@@ -178,11 +186,6 @@ class FakeKernel:
 
     def close(self) -> None:
         self.stop()
-
-    def finished(self) -> bool:
-        if self._job is None:
-            return True
-        return self.flush() == len(self._job[3])
 
     @property
     def running(self) -> bool:
@@ -194,13 +197,13 @@ class FakeKernel:
             return 0
         start, can_id, extended, payloads, period = self._job
         now = self.medium.clock.t
-        times = [start + j * (period + self.lag_s) for j in range(len(payloads))]
-        sent = sum(1 for t in times if t <= now + 1e-12)
+        step = period + self.lag_s
+        sent = int((now - start + 1e-12) // step) + 1
         for j in range(self._recorded, sent):
-            msg = can.Message(timestamp=self.medium.clock.base + times[j], arbitration_id=can_id,
-                              is_extended_id=extended, data=payloads[j])
-            self.medium.sent.append((self.medium.clock.base + times[j], msg))
-        self.medium.sent.sort(key=lambda entry: entry[0])
+            t = self.medium.clock.base + start + j * step
+            msg = can.Message(timestamp=t, arbitration_id=can_id, is_extended_id=extended,
+                              data=payloads[j % len(payloads)])
+            bisect.insort(self.medium.sent, (t, msg), key=lambda entry: entry[0])
         self._recorded = sent
         return sent
 

@@ -242,10 +242,12 @@ def test_a_batch_read_gives_what_reads_one_by_one_give(make_bus: Any) -> None:
                               pytest.approx(float("nan"), nan_ok=True))
 
 
-def test_a_kernel_job_sends_its_frames_and_stop_counts_what_went_out(
+def test_a_kernel_job_cycles_its_frames_holds_its_period_and_stop_counts_what_went_out(
         vcan_channel: str, make_bus: Any) -> None:
-    """rtrate.daemon.bcm.CyclicSender on the real CAN_BCM: the first frame at once, one per
-    period after it, the job's end, and a stop mid-job that counts exactly what went out."""
+    """rtrate.daemon.bcm.CyclicSender on the real CAN_BCM: the first frame at once, then
+    the sequence over and over, one per period; steered as the loop steers it (every 20 ms
+    here), frame j keeps to the first's time + j periods; a stop counts exactly what went
+    out, also right after the start."""
     from rtrate.daemon.bcm import CyclicSender
 
     rx = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
@@ -253,22 +255,31 @@ def test_a_kernel_job_sends_its_frames_and_stop_counts_what_went_out(
     payloads = [bytes([i]) * 8 for i in range(5)]
     try:
         sender.start(RATE_ID, True, payloads, 0.010)
-        got = [rx.recv(WAIT_S) for _ in payloads]
-        assert [bytes(m.data) for m in got if m is not None] == payloads
-        gaps = [b.timestamp - a.timestamp for a, b in itertools.pairwise(got)]  # type: ignore[union-attr]
-        assert all(0.0099 <= gap <= 0.030 for gap in gaps), gaps
-        time.sleep(0.02)
-        assert sender.stop() == (5, False) and rx.recv(0.05) is None  # it ended by itself
-        many = [bytes([i]) * 8 for i in range(40)]
-        sender.start(RATE_ID, True, many, 0.010)
-        time.sleep(0.055)
+        until = time.monotonic() + 1.0
+        while time.monotonic() < until:
+            sender.steer()
+            time.sleep(0.02)
         sent, ambiguous = sender.stop()
         time.sleep(0.03)
         seen = []
         while (msg := rx.recv(0.0)) is not None:
-            seen.append(bytes(msg.data))
-        assert seen == many[:len(seen)] and 3 <= len(seen) <= 39
-        assert sent == len(seen) or (ambiguous and sent == len(seen) + 1)
+            seen.append(msg)
+        assert [bytes(m.data) for m in seen] == [payloads[j % 5] for j in range(len(seen))]
+        assert (sent, ambiguous) == (len(seen), False) and 70 <= len(seen) <= 102, sent
+        first = seen[0].timestamp
+        errors = [m.timestamp - (first + j * 0.010) for j, m in enumerate(seen)]
+        # its timer stretches each period by its latency (0.4 ms under emulation): unsteered
+        # the last frame would be 40 ms late; steered it stays within a few milliseconds
+        assert max(abs(e) for e in errors[30:]) < 0.005, (sender.lag_s, sender.steers, errors)
+        assert sender.steers > 0
+        sender.start(RATE_ID, True, payloads, 0.010)
+        sent, ambiguous = sender.stop()
+        time.sleep(0.03)
+        again = []
+        while (msg := rx.recv(0.0)) is not None:
+            again.append(bytes(msg.data))
+        assert again == payloads[:len(again)] and 1 <= len(again) <= 2
+        assert (sent, ambiguous) == (len(again), False)
     finally:
         sender.close()
 
