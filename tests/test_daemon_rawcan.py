@@ -184,3 +184,28 @@ def test_a_batch_read_takes_what_is_queued_up_to_its_limit(
         [(ident, data, True) for ident, data in sent]
     stamps = [f.timestamp_s for f in got]
     assert stamps == sorted(stamps) and before - 1.0 < stamps[0] <= time.time()
+
+
+def test_a_skim_counts_what_it_read_before_an_error_and_raises_one_before_any(
+        pair: tuple[RawCanSocket, socket.socket], monkeypatch: pytest.MonkeyPatch) -> None:
+    # (the echo socket of rtrate.daemon.bcm counts a kernel job's frames with it: a link
+    # going down while it reads must not lose the frames already read from the count)
+    raw, peer = pair
+    raw._sock.setsockopt(socket.SOL_SOCKET, SCM_TIMESTAMPNS, 1)  # = SO_TIMESTAMPNS
+    for i in range(BATCH_MAX + 3):
+        peer.send(CAN_FRAME.pack(0x0CFF5080 | CAN_EFF_FLAG, 8, bytes([i % 256]) * 8))
+    real = raw._receive
+    fail = [False, True]  # the first batch is read, then the socket reports ENETDOWN
+
+    def receive(batch: object, limit: int) -> int:
+        if fail and fail.pop(0):
+            raise OSError(100, "Network is down")
+        return real(batch, limit)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(raw, "_receive", receive)
+    count, first, last = raw.skim()
+    assert count == BATCH_MAX and first <= last
+    assert raw.skim()[0] == 3  # the rest, the error having been reported
+    fail.append(True)
+    with pytest.raises(OSError, match="Network is down"):
+        raw.skim()

@@ -60,7 +60,7 @@ ECHO_WAIT_S = 0.002
 DUE_MARGIN_S = 0.0005
 STEER_PERIOD_S = 0.2  # how often a running job is re-timed (at the loop's wake-ups)
 FIRST_STEER_S = 0.05  # the first time, this soon after the start: its latency is learnt then
-STEER_FRAMES = 20  # a phase error is taken out over this many frames
+STEER_FRAMES = 40  # a phase error is taken out over this many frames (two steers' worth)
 STEER_STEP_S = 2e-6  # a smaller change of the interval is not worth a TX_SETUP
 SO_TIMESTAMPNS = 35  # asm-generic/socket.h (Python's socket module does not name it)
 # struct bcm_msg_head (linux/can/bcm.h): opcode, flags, count, ival1 and ival2 (struct
@@ -110,8 +110,9 @@ class CyclicSender:
     Steering: with frame j heard at s_j and the first at s_0, the phase error is
     e = s_j − (s_0 + j·T) (T the period), the latency λ the mean interval since the last
     steer minus the interval set, and the interval set next  ival = T − λ − e/STEER_FRAMES,
-    kept within [T/2, T]: a drift of λ is taken out, and the error over STEER_FRAMES frames
-    (a steer's worth).
+    kept within [T/2, T]: a drift of λ is taken out, and about half the error by the next
+    steer (the latency under emulation varies by tenths of a millisecond from steer to
+    steer: a harder correction overshoots).
     """
 
     def __init__(self, channel: str, monotonic: Callable[[], float] = time.monotonic,
@@ -137,7 +138,6 @@ class CyclicSender:
         # how much the kernel's timer stretches each period (its latency), learnt from the
         # stamps of the frames heard back; kept from job to job
         self.lag_s = 0.0
-        self._lag_learnt = False
         self.steers = 0  # interval changes made (TX_SETUP of the running job)
         self._running = False
         self._raw_id = 0
@@ -190,11 +190,10 @@ class CyclicSender:
         before, before_s = self._steered if self._steered[0] else (0, self._first_s)
         if j - before >= 3 and math.isfinite(last - before_s):
             # λ = mean interval since the last steer (or the first frame) − the interval the
-            # kernel had
+            # kernel had; averaged (under emulation a new job's first frames lag most: the
+            # emulator translates the timer's code on its first runs)
             lag = (last - before_s) / (j - before) - self._interval_s
-            lag = lag if not self._lag_learnt else 0.5 * (self.lag_s + lag)
-            self.lag_s = min(max(0.0, lag), 0.2 * period)
-            self._lag_learnt = True
+            self.lag_s = min(max(0.0, 0.5 * (self.lag_s + lag)), 0.2 * period)
         self._steered = (j, last)
         error = last - (self._first_s + j * period)
         if not math.isfinite(error):
@@ -266,7 +265,10 @@ class CyclicSender:
     def _listen(self) -> None:
         """Count the job's frames heard back since the last call; OSError when the echo
         socket cannot be read."""
-        count, first, last = self._heard_frames.skim()
+        try:
+            count, first, last = self._heard_frames.skim()
+        except OSError:  # a link that went down leaves its error on it, reported once
+            count, first, last = self._heard_frames.skim()
         if count:
             if self._heard == 0:
                 self._first_s = first

@@ -243,16 +243,34 @@ class RawCanSocket:
     def skim(self) -> tuple[int, float, float]:
         """Empty the queue without making frames: how many it held, and the kernel stamps of
         the first and the last (NaN when none, or when a message carries no stamp). Never
-        blocks; OSError as :meth:`read_queued` raises it."""
+        blocks; OSError as :meth:`read_queued` raises it, but only before a frame was read:
+        an error after some (a link going down meanwhile; the socket reports it once) ends
+        the skim with those, so they are never lost from the count."""
         batch = self._batch
         count, first, last = 0, math.nan, math.nan
         if batch is None:
-            while (frame := self.read_queued()) is not None:
+            while True:
+                try:
+                    frame = self.read_queued()
+                except OSError:
+                    if count:
+                        break
+                    raise
+                if frame is None:
+                    break
                 first = frame.timestamp_s if count == 0 else first
                 last = frame.timestamp_s
                 count += 1
             return count, first, last
-        while got := self._receive(batch, BATCH_MAX):
+        while True:
+            try:
+                got = self._receive(batch, BATCH_MAX)
+            except OSError:
+                if count:
+                    break
+                raise
+            if not got:
+                break
             if count == 0:
                 first = self._stamp_of(batch, 0)
             last = self._stamp_of(batch, got - 1)
