@@ -483,6 +483,18 @@ def test_diag_pages_agree_with_cantools(db: Database) -> None:
         assert merged["DIAG_TxLate"] == snap.tx_late % 250
 
 
+def test_diag_pages_of_a_repeated_snapshot_are_those_of_a_fresh_encoder(db: Database) -> None:
+    # idle, each period reports the last period's snapshot: the encoder keeps its words
+    layout = compile_message(db, "RTRATE_DIAG")
+    encoder = DiagEncoder(layout, 0xFF61, True)
+    a = DiagSnapshot(0, 3, 12.5, 0.01, 100, 2, 1, 0, 0, 0, 4.0, 1.1, 0.2)
+    b = a._replace(rx_sensor_frames=101, reynolds=math.nan)
+    for k, snap in enumerate((a, a, a, b, b, a, b)):
+        fresh = DiagEncoder(layout, 0xFF61, True)
+        fresh._e2e.next_counter = (5 * k) % 16
+        assert encoder.encode(snap) == fresh.encode(snap), k
+
+
 def test_diag_saturation_markers_and_errors(db: Database) -> None:
     message = db.get_message_by_name("RTRATE_DIAG")
     layout = compile_message(db, "RTRATE_DIAG")

@@ -78,7 +78,7 @@ class DiagEncoder:
     is sent as "not available" (all ones). Each page frame advances the alive counter.
     """
 
-    __slots__ = ("_e2e", "_pages", "layout")
+    __slots__ = ("_e2e", "_last", "_pages", "layout")
 
     def __init__(self, layout: MessageLayout, data_id: int, e2e_enabled: bool) -> None:
         where = f"message {layout.name}"
@@ -103,11 +103,22 @@ class DiagEncoder:
         self._pages = tuple(pages)
         self._e2e = E2EStamp(layout, "DIAG", data_id, e2e_enabled, 0)
         self.layout = layout
+        self._last: tuple[DiagSnapshot, list[int]] | None = None  # a snapshot and its words
 
     def encode(self, snapshot: DiagSnapshot) -> list[bytes]:
-        """The five page payloads for ``snapshot`` (advances the alive counter five times)."""
-        words = [self._page_word(base, fields, snapshot) for base, fields in self._pages]
-        return [self._e2e.stamp(word) for word in words]
+        """The five page payloads for ``snapshot`` (advances the alive counter five times).
+
+        Idle, every period reports the same snapshot: the words of the last one are kept,
+        and only the alive counters and CRCs are new (tests/test_matrix_diag.py checks
+        the outputs against a fresh encoder's)."""
+        last = self._last
+        if last is not None and last[0] == snapshot:
+            words = last[1]
+        else:
+            words = [self._page_word(base, fields, snapshot) for base, fields in self._pages]
+            self._last = (snapshot, words)
+        stamp = self._e2e.stamp
+        return [stamp(word) for word in words]
 
     @staticmethod
     def _page_word(base: int, fields: tuple[_DiagField, ...], snapshot: DiagSnapshot) -> int:
