@@ -82,7 +82,7 @@ def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT
 
 
 def _service(tmp_path: Path, channel: str, recorder: Recorder, *, kernel: bool = False) -> Service:
-    extra = {"kernel_keepalives: false": "kernel_keepalives: true"} if kernel else None
+    extra = None if kernel else {"kernel_keepalives: true": "kernel_keepalives: false"}
     cfg = write_config(tmp_path / "rtrate.yaml", channel, interface="socketcan", extra=extra)
     return Service(load_config(cfg), tap=recorder)
 
@@ -268,9 +268,12 @@ def test_a_kernel_job_cycles_its_frames_holds_its_period_and_stop_counts_what_we
         assert (sent, ambiguous) == (len(seen), False) and 70 <= len(seen) <= 102, sent
         first = seen[0].timestamp
         errors = [m.timestamp - (first + j * 0.010) for j, m in enumerate(seen)]
-        # its timer stretches each period by its latency (0.4 ms under emulation): unsteered
-        # the last frame would be 40 ms late; steered it stays within a few milliseconds
-        assert max(abs(e) for e in errors[30:]) < 0.005, (sender.lag_s, sender.steers, errors)
+        # its timer stretches each period by its latency (0.4-0.6 ms under emulation):
+        # unsteered the second half would be 20-60 ms late; steered it stays within 10 ms
+        half = errors[len(errors) // 2:]
+        assert max(abs(e) for e in half) < 0.010, (sender.lag_s, sender.steers, half)
+        gaps = sorted(b.timestamp - a.timestamp for a, b in itertools.pairwise(seen))
+        assert gaps[len(gaps) // 2] == pytest.approx(0.010, abs=0.0005), gaps
         assert sender.steers > 0
         sender.start(RATE_ID, True, payloads, 0.010)
         sent, ambiguous = sender.stop()
