@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--channel", default="vcan0")
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--loop-keepalives", action="store_true",
-                        help="can.kernel_keepalives: false, the default (the loop sends them)")
+                        help="can.kernel_keepalives: false (the loop sends them; the default: the kernel)")
     args = parser.parse_args(argv)
     spent: collections.Counter[str] = collections.Counter()
     calls: collections.Counter[str] = collections.Counter()
@@ -77,8 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in names:
             setattr(cls, name, timed(spent, calls, f"{cls.__name__}.{name}", getattr(cls, name)))
     with tempfile.TemporaryDirectory(prefix="rtrate-idle-") as tmp:
-        extra = None if args.loop_keepalives else {
-            "kernel_keepalives: false": "kernel_keepalives: true"}
+        extra = {"kernel_keepalives: true": "kernel_keepalives: false"} if args.loop_keepalives else None
         config = load_config(write_config(Path(tmp) / "rtrate.yaml", args.channel,
                                           interface="socketcan", extra=extra))
         ebs = can.Bus(interface="socketcan", channel=args.channel, ignore_config=True,

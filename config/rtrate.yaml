@@ -39,7 +39,7 @@ can:
   outputs:
     brake_rate: {message: BRAKE_RATE, e2e: true, data_id: 0xFF60}
     diag: {message: RTRATE_DIAG, e2e: true, data_id: 0xFF61}
-  kernel_keepalives: false    # SocketCAN: idle keep-alives from the kernel (CAN_BCM); README: opt-in, why
+  kernel_keepalives: true     # SocketCAN: idle keep-alives from the kernel (CAN_BCM), else the loop's
 
 timing:
   max_skew_s: 0.002           # a PD sample pairs only with a PI sample this close

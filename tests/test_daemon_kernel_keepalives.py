@@ -29,7 +29,7 @@ from tests.support.fakes import (
 )
 from tests.synth import T0, stream
 
-KERNEL_ON = {"kernel_keepalives: false": "kernel_keepalives: true"}  # (opt-in)
+KERNEL_OFF = {"kernel_keepalives: true": "kernel_keepalives: false"}  # (the default: true)
 
 
 def traffic() -> list[CanFrame]:
@@ -48,7 +48,7 @@ def run(tmp_path: Path, frames: list[CanFrame], *, kernel: bool, until: float,
     """The service on a scripted SocketCAN bus, with (or without) the fake kernel."""
     sub = tmp_path / ("kernel" if kernel else "loop")
     sub.mkdir(exist_ok=True)
-    config = make_config(sub, "can9", interface="socketcan", extra=KERNEL_ON if kernel else None)
+    config = make_config(sub, "can9", interface="socketcan", extra=None if kernel else KERNEL_OFF)
     clock = FakeClock(base=START)
     medium = Medium(clock)
     medium.deliver(frames, delay_s=delay_s)
@@ -166,7 +166,7 @@ def test_a_frame_queued_late_behind_a_kernel_keepalive_comes_after_it_as_with_th
 
 def test_without_the_kernel_sender_the_loop_sends_the_keepalives(tmp_path: Path,
                                                                  caplog: pytest.LogCaptureFixture) -> None:
-    config = make_config(tmp_path, "can9", interface="socketcan", extra=KERNEL_ON)
+    config = make_config(tmp_path, "can9", interface="socketcan")
     clock = FakeClock(base=START)
     medium = Medium(clock)
 
@@ -182,7 +182,7 @@ def test_without_the_kernel_sender_the_loop_sends_the_keepalives(tmp_path: Path,
 
 def test_a_failing_kernel_job_hands_the_keepalives_back_to_the_loop(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    config = make_config(tmp_path, "can9", interface="socketcan", extra=KERNEL_ON)
+    config = make_config(tmp_path, "can9", interface="socketcan")
     clock = FakeClock(base=START)
     medium = Medium(clock)
     fake = FakeKernel(medium)
@@ -195,8 +195,8 @@ def test_a_failing_kernel_job_hands_the_keepalives_back_to_the_loop(
     assert "keep-alives from the kernel failed" in caplog.text
 
 
-def test_other_interfaces_and_the_default_config_never_use_the_kernel(tmp_path: Path) -> None:
-    for interface, extra in (("virtual", KERNEL_ON), ("socketcan", None)):
+def test_other_interfaces_and_a_config_that_says_so_never_use_the_kernel(tmp_path: Path) -> None:
+    for interface, extra in (("virtual", None), ("socketcan", KERNEL_OFF)):
         sub = tmp_path / interface
         sub.mkdir()
         config = make_config(sub, "can9", interface=interface, extra=extra)
@@ -211,7 +211,7 @@ def test_other_interfaces_and_the_default_config_never_use_the_kernel(tmp_path: 
 
 
 def test_stop_reload_and_bus_faults_end_the_kernel_job(tmp_path: Path) -> None:
-    config = make_config(tmp_path, "can9", interface="socketcan", extra=KERNEL_ON)
+    config = make_config(tmp_path, "can9", interface="socketcan")
     clock = FakeClock(base=START)
     medium = Medium(clock)
     fake = FakeKernel(medium)
@@ -255,7 +255,7 @@ def test_planned_keepalives_are_what_advance_emits_and_change_nothing(tmp_path: 
 
 def test_a_pipeline_failure_or_a_handover_out_of_step_stops_the_kernel_job(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
-    config = make_config(tmp_path, "can9", interface="socketcan", extra=KERNEL_ON)
+    config = make_config(tmp_path, "can9", interface="socketcan")
     clock = FakeClock(base=START)
     medium = Medium(clock)
     fake = FakeKernel(medium)

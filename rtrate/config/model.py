@@ -90,9 +90,9 @@ class CanConfig:
     brake_rate: OutputConfig
     diag: OutputConfig
     receive_own_messages: bool = False
-    # SocketCAN: idle keep-alives sent by the kernel's broadcast manager (rtrate.daemon.bcm);
-    # opt-in: under emulation its job boundaries stretch a keep-alive gap (README)
-    kernel_keepalives: bool = False
+    # SocketCAN: idle keep-alives sent by the kernel's broadcast manager (rtrate.daemon.bcm),
+    # not the loop (false: the loop always; without CAN_BCM the loop anyway)
+    kernel_keepalives: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -308,7 +308,7 @@ def _parse_can(s: Section, base_dir: Path) -> CanConfig:
     diag = _parse_output(outputs.section("diag"), "RTRATE_DIAG", 0xFF61)
     outputs.done()
     receive_own = s.boolean("receive_own_messages", False)
-    kernel_keepalives = s.boolean("kernel_keepalives", False)
+    kernel_keepalives = s.boolean("kernel_keepalives", True)
     s.done()
     return CanConfig(interface, channel, bitrate, dbc_path, p_i, p_d, theta_i, brake_rate, diag,
                      receive_own, kernel_keepalives)
