@@ -436,7 +436,7 @@ class Service:
         for index, frame in enumerate(frames):
             if tap is not None:
                 pair = pipeline.measured_of(frame) if measured is None else measured[index]
-            if frame.arbitration_id == rate_id and (owed or self._cycle):
+            if (owed or self._cycle) and frame.arbitration_id == rate_id:
                 cycle = self._cycle
                 expected = owed[0].data if owed else cycle[self._cycle_emitted % len(cycle)]
                 if frame.data == expected:  # the kernel sent it (rtrate.daemon.bcm)
