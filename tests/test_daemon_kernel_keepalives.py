@@ -281,3 +281,47 @@ def test_a_pipeline_failure_or_a_handover_out_of_step_stops_the_kernel_job(
     assert not fake.running and not service._cycle
     assert "handover out of step" in caplog.text
     assert medium.sent_frames(RATE_ID)[-1].data == bytes(8)  # sent by the loop instead
+
+
+def _kernel_service(tmp_path: Path) -> tuple[Service, FakeClock, Medium, FakeKernel]:
+    config = make_config(tmp_path, "can9", interface="socketcan")
+    clock = FakeClock(base=START)
+    medium = Medium(clock)
+    fake = FakeKernel(medium)
+    service = Service(config, clock=clock, bus_factory=medium.factory, cyclic_factory=fake.factory)
+    service.start()
+    return service, clock, medium, fake
+
+
+def test_a_stalled_loop_takes_over_what_the_kernel_sent_meanwhile_without_a_restart(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    service, clock, medium, fake = _kernel_service(tmp_path)
+    run_until(service, clock, START + 0.5)
+    assert fake.running
+    clock.t += 1.5  # the loop stalls beyond the jump limit; the kernel keeps sending
+    run_until(service, clock, START + 2.5)
+    service.stop()
+    rate = [(t, bytes(m.data)) for t, m in medium.sent if m.arbitration_id == RATE_ID][:-1]
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(rate)]
+    # (the first at the start, the next at its due time plus the hold-back, then 10 ms)
+    assert len(rate) >= 249 and max(gaps[1:]) == pytest.approx(0.010, abs=1e-6)
+    # the pipeline emitted every keep-alive the kernel sent, once: the counter steps by one
+    assert all(((b[1][6] & 0x0F) - (a[1][6] & 0x0F)) % 16 == 1 for a, b in itertools.pairwise(rate))
+    assert service.stats.kernel_keepalives >= len(rate) - 6
+    assert service.stats.tx_frames == len(medium.sent)
+    assert "receive clock moved" not in caplog.text  # no restart: the bus never went quiet
+
+
+def test_a_clock_step_under_a_kernel_job_restarts_the_output_clock_without_a_burst(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    service, clock, medium, fake = _kernel_service(tmp_path)
+    run_until(service, clock, START + 0.5)
+    assert fake.running
+    clock.base += 3600.0  # the receive clock steps an hour forward
+    run_until(service, clock, START + 3600.0 + 1.0)
+    service.stop()
+    assert "receive clock moved" in caplog.text
+    rate = [t for t, m in medium.sent if m.arbitration_id == RATE_ID]
+    # about a keep-alive per 10 ms of the second the run lasted, not an hour's worth
+    assert 95 <= len(rate) <= 105 and service.stats.tx_frames == len(medium.sent)
+    assert len(fake.jobs) == 2  # the first job stopped at the step, a new one after the restart
