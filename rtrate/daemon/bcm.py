@@ -63,6 +63,9 @@ FIRST_STEER_S = 0.05  # the first time, this soon after the start: its latency i
 STEER_FRAMES = 40  # a phase error is taken out over this many frames (two steers' worth)
 STEER_STEP_S = 2e-6  # a smaller change of the interval is not worth a TX_SETUP
 SO_TIMESTAMPNS = 35  # asm-generic/socket.h (Python's socket module does not name it)
+SO_MEMINFO = 55  # asm-generic/socket.h: u32 sk_meminfo[SK_MEMINFO_VARS] (linux/sock_diag.h)
+SK_MEMINFO_DROPS = 8
+_MEMINFO = struct.Struct("=9I")
 # struct bcm_msg_head (linux/can/bcm.h): opcode, flags, count, ival1 and ival2 (struct
 # bcm_timeval: two longs each), can_id, nframes; its frames[] are 8-byte aligned
 _HEAD = struct.Struct("@3I4l2I")
@@ -151,6 +154,8 @@ class CyclicSender:
         self._last_s = math.nan
         self._steered = (0, math.nan)  # (frames heard, last stamp) at the last steer
         self._steer_at = math.inf
+        self._drops_seen = 0  # the echo socket's drop count, as last read
+        self._lost_since_steer = False
 
     @property
     def running(self) -> bool:
@@ -170,6 +175,7 @@ class CyclicSender:
         self._body = b"".join(_FRAME.pack(raw_id, len(data), data) for data in payloads)
         self._hear(raw_id)
         self._heard, self._first_s, self._last_s = 0, math.nan, math.nan
+        self._drops_seen, self._lost_since_steer = self._echo_drops(), False
         self._steered = (0, math.nan)
         self._started_wall = self._wall()
         self._setup(socket.CAN_BCM_SETTIMER | socket.CAN_BCM_STARTTIMER, period_s - self.lag_s)
@@ -184,6 +190,9 @@ class CyclicSender:
             return
         self._steer_at = now + STEER_PERIOD_S
         self._listen()
+        if self._lost_since_steer:  # (the next one measures from the first frame)
+            self._lost_since_steer = False
+            return
         if self._heard < 2:
             return
         period, j, last = self._period_s, self._heard - 1, self._last_s
@@ -265,15 +274,32 @@ class CyclicSender:
     def _listen(self) -> None:
         """Count the job's frames heard back since the last call; OSError when the echo
         socket cannot be read."""
+        heard_frames = self._heard_frames
         try:
-            count, first, last = self._heard_frames.skim()
+            count, first, last = heard_frames.skim()
         except OSError:  # a link that went down leaves its error on it, reported once
-            count, first, last = self._heard_frames.skim()
+            count, first, last = heard_frames.skim()
         if count:
             if self._heard == 0:
                 self._first_s = first
             self._heard += count
             self._last_s = last
+        # frames its full queue could not take (a loop stalled for seconds): sent all the
+        # same; the last stamp may then be an earlier frame's, so that steer is skipped
+        drops = self._echo_drops()
+        lost = drops - self._drops_seen
+        if lost > 0:
+            self._drops_seen = drops
+            self._heard += lost
+            self._steered = (0, math.nan)
+            self._lost_since_steer = True
+
+    def _echo_drops(self) -> int:
+        """Frames the echo socket's full queue dropped since it was made (SO_MEMINFO: the
+        frames queued after a drop carry the count, but a stalled reader's queue holds
+        only frames from before it, so the count is read from the socket itself)."""
+        info = self._echo.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO.size)
+        return int(_MEMINFO.unpack_from(info)[SK_MEMINFO_DROPS])
 
     def _due_by(self, t_s: float) -> bool:
         """A frame after the last one heard may have gone out by ``t_s`` (wall clock)."""

@@ -287,6 +287,32 @@ def test_a_kernel_job_cycles_its_frames_holds_its_period_and_stop_counts_what_we
         sender.close()
 
 
+def test_a_kernel_job_counts_the_frames_its_full_echo_queue_dropped(
+        vcan_channel: str, make_bus: Any) -> None:
+    """A loop that does not read the sender's echo socket for a while (stalled): its queue
+    overflows, and the frames the kernel dropped from it (SO_RXQ_OVFL) still count as
+    sent, so a stop never reports fewer than went out."""
+    import socket
+
+    from rtrate.daemon.bcm import CyclicSender
+
+    rx = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
+    sender = CyclicSender(vcan_channel)
+    sender._echo.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 0)  # the kernel's least
+    try:
+        sender.start(RATE_ID, True, [bytes([i]) * 8 for i in range(16)], 0.010)
+        time.sleep(0.4)  # about 40 frames, a few of which the echo queue holds
+        sent, ambiguous = sender.stop()
+        time.sleep(0.03)
+        seen = 0
+        while rx.recv(0.0) is not None:
+            seen += 1
+        assert sender._echo_drops() > 0, "the echo queue did not overflow"
+        assert (sent, ambiguous) == (seen, False) and seen >= 30
+    finally:
+        sender.close()
+
+
 def test_idle_keepalives_from_the_kernel_are_the_pipelines_with_counters_in_step(
         tmp_path: Path, vcan_channel: str, make_bus: Any) -> None:
     """The daemon idle, then a burst of sensor frames, then idle again: on the bus every
