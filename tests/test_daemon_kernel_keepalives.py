@@ -62,6 +62,17 @@ def run(tmp_path: Path, frames: list[CanFrame], *, kernel: bool, until: float,
     return service, medium, fake, tap
 
 
+def _kernel_service(tmp_path: Path) -> tuple[Service, FakeClock, Medium, FakeKernel]:
+    """The service on a scripted SocketCAN bus with the fake kernel (the default config)."""
+    config = make_config(tmp_path, "can9", interface="socketcan")
+    clock = FakeClock(base=START)
+    medium = Medium(clock)
+    fake = FakeKernel(medium)
+    service = Service(config, clock=clock, bus_factory=medium.factory, cyclic_factory=fake.factory)
+    service.start()
+    return service, clock, medium, fake
+
+
 @pytest.fixture(autouse=True)
 def _links_up(monkeypatch: pytest.MonkeyPatch) -> None:
     # the scripted bus has no /sys/class/net entry: take every link as up
@@ -255,12 +266,7 @@ def test_planned_keepalives_are_what_advance_emits_and_change_nothing(tmp_path: 
 
 def test_a_pipeline_failure_or_a_handover_out_of_step_stops_the_kernel_job(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
-    config = make_config(tmp_path, "can9", interface="socketcan")
-    clock = FakeClock(base=START)
-    medium = Medium(clock)
-    fake = FakeKernel(medium)
-    service = Service(config, clock=clock, bus_factory=medium.factory, cyclic_factory=fake.factory)
-    service.start()
+    service, clock, medium, fake = _kernel_service(tmp_path)
     run_until(service, clock, START + 0.15)
     assert fake.running
     # the pipeline fails in a tick: rebuilt, and the old one's keep-alives stop with it
@@ -281,16 +287,6 @@ def test_a_pipeline_failure_or_a_handover_out_of_step_stops_the_kernel_job(
     assert not fake.running and not service._cycle
     assert "handover out of step" in caplog.text
     assert medium.sent_frames(RATE_ID)[-1].data == bytes(8)  # sent by the loop instead
-
-
-def _kernel_service(tmp_path: Path) -> tuple[Service, FakeClock, Medium, FakeKernel]:
-    config = make_config(tmp_path, "can9", interface="socketcan")
-    clock = FakeClock(base=START)
-    medium = Medium(clock)
-    fake = FakeKernel(medium)
-    service = Service(config, clock=clock, bus_factory=medium.factory, cyclic_factory=fake.factory)
-    service.start()
-    return service, clock, medium, fake
 
 
 def test_a_stalled_loop_takes_over_what_the_kernel_sent_meanwhile_without_a_restart(

@@ -25,8 +25,9 @@ What this relies on, from the kernel's net/can/bcm.c (Linux 4.x to 6.x):
 
 Counting what a job sent (:meth:`CyclicSender.stop`): a CAN_RAW socket on the same
 interface hears the job's frames (the kernel loops every frame sent back to the host's
-other sockets; its filter lets them in only while a job runs); a frame the kernel could
-not send (the link went down) is not heard. After the delete, a frame sent just before it
+other sockets; its filter lets them in only while a job runs), and the frames its full
+queue dropped (a loop that did not read it for seconds) count too; a frame the kernel
+could not send (the link went down) is not heard. After the delete, a frame sent just before it
 may not have been looped back yet: when one was due, the stop waits up to ECHO_WAIT_S for
 it. Only when that socket cannot be read is a stop reported as ambiguous, with the frame
 that may have gone out counted as sent: the receivers then see the alive counter step by
