@@ -11,6 +11,10 @@ which adds two clock readings per frame). Set beside load_vcan's CPU per sensor 
 daemon (same machine, same feed), it says how much of the daemon's cost is the pipeline's
 and how much its loop's and I/O's. It says whether the Kalman modules are compiled
 (``make compile``). Inside ``tools/vcan-vm`` it measures the guest.
+
+It also prints the pipeline's share of an idle wake-up: ``Pipeline.advance`` over one
+RTRATE_DIAG period with no inputs (ten keep-alives and five pages), the least of
+``--repeat`` passes of 2,000 periods each.
 """
 
 from __future__ import annotations
@@ -78,6 +82,23 @@ def per_frame_us(config_path: Path, frames: list[CanFrame], repeat: int) -> tupl
     return total, pi, pd
 
 
+def idle_period_us(config_path: Path, repeat: int, periods: int = 2000) -> float:
+    """µs of process time for ``Pipeline.advance`` over one idle RTRATE_DIAG period."""
+    config = load_config(config_path)
+    period = config.timing.diag_period_s
+    best = float("inf")
+    for _ in range(repeat):
+        pipeline = Pipeline(config)
+        t = 1.7e9
+        pipeline.start(t)
+        advance = pipeline.advance
+        t0 = time.process_time()
+        for n in range(1, periods + 1):
+            advance(t + n * period)
+        best = min(best, (time.process_time() - t0) / periods * 1e6)
+    return best
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sensor-rate", type=float, default=500.0)
@@ -95,6 +116,9 @@ def main(argv: list[str] | None = None) -> int:
             frames = feed(config, args.sensor_rate, args.seconds, tmp)
             total, pi, pd = per_frame_us(config, frames, args.repeat)
             print(f"| {kind} | {total:.1f} | {pi:.1f} | {pd:.1f} |")
+        idle = idle_period_us(tmp / "isothermal.yaml", args.repeat)
+    print(f"\nidle: Pipeline.advance over one RTRATE_DIAG period (ten keep-alives, five "
+          f"pages): {idle:.1f} µs")
     return 0
 
 
