@@ -8,6 +8,7 @@ because the daemon's reopen backoff runs on the real clock.
 from __future__ import annotations
 
 import itertools
+import os
 import subprocess
 import threading
 import time
@@ -81,8 +82,20 @@ def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = WAIT
         time.sleep(0.01)
 
 
-def _service(tmp_path: Path, channel: str, recorder: Recorder, *, kernel: bool = False) -> Service:
-    extra = None if kernel else {"kernel_keepalives: true": "kernel_keepalives: false"}
+# Under emulation (tools/vcan-vm) the daemon needs about twice the CPU of a bare raw-socket
+# loop per sensor frame, so a test that wants every output on time sends its sensor frames
+# this many times slower than 1 kHz and stretches the pairing and freshness limits as much,
+# as the e2e tests do (tests/vcan/test_e2e_canutils.py, _slowdown): the daemon then keeps
+# up with another CPU-bound process beside the VM.
+PACE = 8.0 if os.environ.get("RTRATE_VCAN_VM") == "1" else 1.0
+
+
+def _service(tmp_path: Path, channel: str, recorder: Recorder, *, kernel: bool = False,
+             pace: float = 1.0) -> Service:
+    extra = {} if kernel else {"kernel_keepalives: true": "kernel_keepalives: false"}
+    if pace != 1.0:  # (the bundled config's values)
+        extra |= {"max_skew_s: 0.002": f"max_skew_s: {0.002 * pace!r}",
+                  "stale_timeout_s: 0.005": f"stale_timeout_s: {0.005 * pace!r}"}
     cfg = write_config(tmp_path / "rtrate.yaml", channel, interface="socketcan", extra=extra)
     return Service(load_config(cfg), tap=recorder)
 
@@ -94,7 +107,7 @@ def _message(frame: CanFrame) -> can.Message:
 def test_kernel_filters_keep_other_traffic_out_and_live_equals_the_pipeline(
         tmp_path: Path, vcan_channel: str, make_bus: Any) -> None:
     recorder = Recorder()
-    service = _service(tmp_path, vcan_channel, recorder)
+    service = _service(tmp_path, vcan_channel, recorder, pace=PACE)
     frames = stream(0.1, lambda t: 150.0 + 400.0 * t, lambda t: 1.0)
     tx = make_bus()
     ebs = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
@@ -104,7 +117,7 @@ def test_kernel_filters_keep_other_traffic_out_and_live_equals_the_pipeline(
             tx.send(_message(frame))
             tx.send(can.Message(arbitration_id=0x0CF00400, data=bytes(8), is_extended_id=True))
             tx.send(can.Message(arbitration_id=PI_ID & 0x7FF, data=bytes(8), is_extended_id=False))
-            time.sleep(0.0005)
+            time.sleep(0.0005 * PACE)
         wait_until(lambda: len(recorder.received) >= len(frames), "all sensor frames")
         time.sleep(0.05)
     assert service.stats.rx_frames == len(frames)  # the kernel dropped everything else
