@@ -617,8 +617,16 @@ def test_link_down_and_up_during_a_run_is_survived(
     assert int(stopped["reopens"]) == 1 and int(stopped["bus"]) >= 1, log
     # A frame whose write the kernel accepted just as the link went down is counted as sent
     # but never looped back to candump: at most that one frame may be missing.
+    # (on a failure: where the alive counter on the bus skips, and what the daemon logged
+    # about the link and its kernel keep-alives)
+    skips = [(round(a.t - marks["down_start"], 4), a.data[6] & 0x0F, b.data[6] & 0x0F)
+             for a, b in itertools.pairwise(rate) if (b.data[6] - a.data[6]) % 16 != 1]
+    notes = [line for line in log.splitlines()
+             if re.search(r"kernel|fault|reopen|late|stopped", line)]
     assert 0 <= int(stopped["tx"]) - len(live) <= 1, (
-        f"candump recorded {len(live)} of the {stopped['tx']} frames rtrate sent")
+        f"candump recorded {len(live)} of the {stopped['tx']} frames rtrate sent; marks "
+        f"{ {k: round(v - marks['down_start'], 4) for k, v in marks.items()} }; BRAKE_RATE "
+        f"counter skips (s after down, from, to) {skips}; log:\n" + "\n".join(notes[-40:]))
     print(f"link down {marks['up_start'] - marks['down_done']:.2f} s; reopened "
           f"{marks['reopened'] - marks['up_start']:.2f} s after up; {len(rate)} BRAKE_RATE "
           f"frames ({len(before)} frames before, {len(after)} after); silent on the bus for "
