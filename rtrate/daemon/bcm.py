@@ -158,11 +158,6 @@ class CyclicSender:
         self._drops_seen = 0  # the echo socket's drop count, as last read
         self._lost_since_steer = False
 
-    @property
-    def running(self) -> bool:
-        """True while a job runs."""
-        return self._running
-
     def start(self, can_id: int, extended: bool, payloads: Sequence[bytes], period_s: float) -> None:
         """Send ``payloads[0]`` now and the next one every ``period_s``, from the first again
         after the last, until :meth:`stop` (8-byte payloads at most, 1 to MAX_FRAMES of
