@@ -44,7 +44,7 @@ TIMED = (
     (service.Service, ("step", "_tick", "_arm", "_steer", "_end_job", "_emit",
                        "_housekeeping", "_wait_s")),
     (bcm.CyclicSender, ("start", "steer", "stop")),
-    (pipeline.Pipeline, ("advance", "planned_keepalives")),
+    (pipeline.Pipeline, ("advance", "planned_keepalives", "planned_diag")),
 )
 
 
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         elapsed = time.monotonic() - start
         cpu, steps = time.process_time() - cpu0, daemon._steps - steps0
         figures, counts = dict(spent), dict(calls)
-        sender = daemon._cyclic  # (closed with the bus at the stop)
+        senders = [job.sender for job in daemon._jobs]  # (closed with the bus at the stop)
         daemon.control.request_stop("done")
         thread.join(10.0)
         heard = []
@@ -107,12 +107,14 @@ def main(argv: list[str] | None = None) -> int:
             heard.append(msg.timestamp)
         ebs.shutdown()
     mode = "the loop" if args.loop_keepalives else "the kernel"
-    steering = ("" if not isinstance(sender, bcm.CyclicSender) else
-                f"; timer latency learnt {1e3 * sender.lag_s:.3f} ms per period, "
-                f"{sender.steers} interval changes")
+    steering = "".join(
+        f"; {job.what}: timer latency learnt {1e3 * sender.lag_s:.3f} ms per period, "
+        f"{sender.steers} interval changes"
+        for job, sender in zip(daemon._jobs, senders) if isinstance(sender, bcm.CyclicSender))
     print(f"idle {args.seconds:g} s on {args.channel}, keep-alives from {mode}: process CPU "
           f"{100 * cpu / elapsed:.1f} % of one CPU, {steps / elapsed:.1f} wake-ups/s; kernel "
-          f"keep-alives {daemon.stats.kernel_keepalives}, ambiguous stops "
+          f"keep-alives {daemon.stats.kernel_keepalives}, kernel DIAG pages "
+          f"{daemon.stats.kernel_pages}, ambiguous stops "
           f"{daemon.stats.kernel_ambiguous}{steering}")
     print("| function | ms CPU per s | calls per s | µs per call |\n|---|---|---|---|")
     for name, seconds in sorted(figures.items(), key=lambda item: -item[1]):

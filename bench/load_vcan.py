@@ -155,8 +155,8 @@ def run_floor(channel: str) -> int:
 
 def run_idle_floor(channel: str, seconds: float) -> int:
     """The idle floor: what the daemon sends without traffic, with the least Python -- a wake
-    every 10 ms (poll until the deadline), one keep-alive, and five DIAG frames every tenth
-    wake; prints its CPU as a percentage of one CPU."""
+    every 10 ms (poll until the deadline), one keep-alive, and a DIAG page every second wake;
+    prints its CPU as a percentage of one CPU."""
     sock = open_raw(channel, [])
     poll = select.poll()
     poll.register(sock.fileno(), select.POLLIN)
@@ -167,7 +167,7 @@ def run_idle_floor(channel: str, seconds: float) -> int:
     while monotonic() - start < seconds:
         due += 0.010
         poll.poll(max(0.0, due - monotonic()) * 1e3)
-        for _ in range(6 if wakes % 10 == 9 else 1):
+        for _ in range(2 if wakes % 2 == 1 else 1):
             send(frame, socket.MSG_DONTWAIT)
         wakes += 1
     cpu_s = process_cpu_s(os.getpid()) - start_cpu
@@ -551,7 +551,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{max(r.latencies_us, default=math.nan):.0f} |")
     floor_r, rt = results
     print(f"\nrtrate idle (no traffic, {args.idle_s:g} s): {idle_pct:.1f} % of one CPU (the idle "
-          f"floor, a keep-alive every 10 ms and DIAG every 100 ms from the least Python: "
+          f"floor, a keep-alive every 10 ms and a DIAG page every 20 ms from the least Python: "
           f"{idle_floor:.1f} %); the whole machine busy meanwhile {idle_machine:.1f} % of one "
           f"CPU (during the idle floor {idle_floor_machine:.1f} %)\n"
           f"  rtrate idle {gap_figures(idle_gaps)}; idle floor {gap_figures(floor_gaps)}\n"

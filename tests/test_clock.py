@@ -43,17 +43,20 @@ def test_stale_pairs_reset_the_inputs_before_an_invalid_input_keepalive() -> Non
     assert clock.advance(0.016) == [Due(KEEPALIVE, 0.016, RateStatus.INVALID_INPUT)]
 
 
-def test_diag_every_period_says_whether_the_inputs_are_stale() -> None:
+def test_diag_pages_spread_over_the_period_say_whether_the_inputs_are_stale() -> None:
     clock = OutputClock(TIMING)
     clock.start(0.0)
-    for k in range(1, 100):
-        clock.tick(k * 0.001)
+    due: list[Due] = []
+    for k in range(1, 101):
+        due += clock.tick(k * 0.001)
         clock.note_pair(k * 0.001)
-    due = clock.tick(0.1)
-    assert due == [Due(DIAG, 0.1, inputs_stale=False)]
-    due = clock.advance(0.2)
-    assert [d for d in due if d.kind is DIAG] == [Due(DIAG, 0.2, inputs_stale=True)]
-    assert kinds(due)[:2] == [(RESET, 0.104), (KEEPALIVE, 0.104)]
+    # one page every 20 ms, pages 0 to 4, each page every 100 ms
+    assert due == [Due(DIAG, (p + 1) * 20_000 / 1e6, inputs_stale=False, page=p) for p in range(5)]
+    due = list(clock.advance(0.2))
+    assert [d for d in due if d.kind is DIAG] == [
+        Due(DIAG, (p + 6) * 20_000 / 1e6, inputs_stale=True, page=p) for p in range(5)]
+    assert kinds(due)[:2] == [(RESET, 0.105), (KEEPALIVE, 0.105)]
+    assert clock.idle_diag(3) == [(0.22, 0), (0.24, 1), (0.26, 2)]
 
 
 def test_a_time_jump_restarts_and_resets_only_while_pairs_flow() -> None:
@@ -108,13 +111,14 @@ def stamp(t_us: int) -> float:
 
 
 def test_diag_and_idle_keepalives_do_not_drift_on_epoch_timestamps() -> None:
-    """DIAG at t0 + n·period, keep-alives at t_idle + k·period: no sum of periods (which
-    loses 3.4 ms an hour at 1.7e9 s)."""
+    """DIAG pages at t0 + n·period/5, keep-alives at t_idle + k·period: no sum of periods
+    (which loses 3.4 ms an hour at 1.7e9 s)."""
     clock = OutputClock(TIMING)
     due = clock.start(stamp(EPOCH_US)) + clock.advance(stamp(EPOCH_US + 3_600_000_000))
     diag = [d.t_s for d in due if d.kind is DIAG]
     keepalives = [d.t_s for d in due if d.kind is KEEPALIVE]
-    assert diag == [stamp(EPOCH_US + n * 100_000) for n in range(1, 36_001)]
+    assert diag == [stamp(EPOCH_US + n * 20_000) for n in range(1, 180_001)]
+    assert [d.page for d in due if d.kind is DIAG][-6:] == [4, 0, 1, 2, 3, 4]
     assert keepalives == [stamp(EPOCH_US + k * 10_000) for k in range(360_001)]
 
 
@@ -144,12 +148,12 @@ def schedule(offset_us: int, frames: list[tuple[int, bool]], end_us: int) -> lis
 
 
 def test_frames_due_at_one_instant_come_out_keepalive_first_in_any_stamp_format() -> None:
-    # pairs until 45 ms: stale at 50 ms, keep-alives at 60, 70, ... 100 ms, where DIAG is due
+    # pairs until 45 ms: stale at 50 ms, keep-alives at 60, 70, 80 ms, where a DIAG page is due
     frames = [(k * 1_000, k > 0) for k in range(46)]
     relative = schedule(0, frames, 200_000)
-    assert relative[relative.index(("reset", 50_000)):][:8] == [
-        ("reset", 50_000), ("keepalive", 50_000), ("keepalive", 60_000), ("keepalive", 70_000),
-        ("keepalive", 80_000), ("keepalive", 90_000), ("keepalive", 100_000), ("diag", 100_000)]
+    assert relative[relative.index(("reset", 50_000)):][:6] == [
+        ("reset", 50_000), ("keepalive", 50_000), ("keepalive", 60_000), ("diag", 60_000),
+        ("keepalive", 70_000), ("keepalive", 80_000)]
     assert schedule(EPOCH_US, frames, 200_000) == relative
 
 

@@ -7,6 +7,7 @@ tested on vcan (tests/vcan/test_daemon_vcan.py).
 from __future__ import annotations
 
 import itertools
+import logging
 from pathlib import Path
 
 import pytest
@@ -21,6 +22,7 @@ from tests.support.fakes import (
     START,
     FakeClock,
     FakeKernel,
+    FakeSender,
     Medium,
     Tap,
     fill,
@@ -107,27 +109,37 @@ def test_the_bus_carries_the_same_frames_whoever_sends_the_keepalives(tmp_path: 
     assert bus_traffic(k_medium, cut) == bus_traffic(l_medium, cut)
     assert kernel.stats.tx_frames == len(k_medium.sent) and loop.stats.tx_frames == len(l_medium.sent)
     assert kernel.stats.kernel_keepalives > 150 and loop.stats.kernel_keepalives == 0
-    # a job per idle stretch, each cycling through the sixteen alive counters; steered at
-    # the loop's wake-ups
-    assert len(fake.jobs) == 4 and fake.opens == 1 and fake.steers > 20
-    assert all(len(payloads) == 16 for _, _, payloads in fake.jobs)
-    assert all(len(set(payloads)) == 16 for _, _, payloads in fake.jobs)
+    # per idle stretch a job for each message, cycling through the sixteen alive counters
+    # (of each RTRATE_DIAG page); steered at the loop's wake-ups
+    ids = [can_id for _, can_id, _ in fake.jobs]
+    assert [set(ids[i:i + 2]) for i in range(0, len(ids), 2)] == [{RATE_ID, DIAG_ID}] * 4
+    assert fake.opens == 2 and fake.steers > 10
+    assert all(len(set(payloads)) == len(payloads) == (16 if can_id == RATE_ID else 80)
+               for _, can_id, payloads in fake.jobs)
+    assert kernel.stats.kernel_pages > 50 and loop.stats.kernel_pages == 0
     # the kernel sent the idle keep-alives at the times the loop does (due + hold-back)
     k_rate = [t for t, m in k_medium.sent if m.arbitration_id == RATE_ID and t < cut]
     l_rate = [t for t, m in l_medium.sent if m.arbitration_id == RATE_ID and t < cut]
-    assert k_rate == pytest.approx(l_rate, abs=1e-6)
-    # and the loop the RTRATE_DIAG pages at theirs: it wakes for them
+    assert k_rate == pytest.approx(l_rate, abs=5e-6)  # (the fake clocks' sums at epoch)
+    # and the RTRATE_DIAG pages at theirs
     k_diag = [t for t, m in k_medium.sent if m.arbitration_id == DIAG_ID and t < cut]
     l_diag = [t for t, m in l_medium.sent if m.arbitration_id == DIAG_ID and t < cut]
-    assert k_diag == pytest.approx(l_diag, abs=1e-6)
+    assert k_diag == pytest.approx(l_diag, abs=5e-6)
 
 
-def test_idle_the_loop_wakes_once_per_diag_period(tmp_path: Path) -> None:
-    # (for the RTRATE_DIAG pages and the STATUS= line; one kernel job all along)
+def test_idle_the_loop_wakes_about_twice_a_second(tmp_path: Path) -> None:
+    # (for the kernel window and the STATUS= line; one kernel job per message all along)
     service, medium, fake, _ = run(tmp_path, [], kernel=True, until=START + 2.0)
     loop, _, _, _ = run(tmp_path, [], kernel=False, until=START + 2.0)
-    assert service._steps / 2.0 <= 12.0 and len(fake.jobs) == 1  # 10 DIAG periods, STATUS=
+    assert service._steps / 2.0 <= 4.0 and [job[1] for job in fake.jobs] == [RATE_ID, DIAG_ID]
     assert loop._steps / 2.0 >= 100.0  # a keep-alive every 10 ms
+    pages = [(t, bytes(m.data)) for t, m in medium.sent if m.arbitration_id == DIAG_ID]
+    # a page every 20 ms, the pages in turn, the alive counter stepping by one
+    assert len(pages) >= 99
+    assert [b[0] - a[0] for a, b in itertools.pairwise(pages)] == pytest.approx(
+        [0.020] * (len(pages) - 1), abs=1e-6)
+    assert [data[0] & 0x0F for _, data in pages[:10]] == [0, 1, 2, 3, 4] * 2
+    assert all(((b[1][6] & 0x0F) - (a[1][6] & 0x0F)) % 16 == 1 for a, b in itertools.pairwise(pages))
     rate = [t for t, m in medium.sent if m.arbitration_id == RATE_ID][:-1]  # (the stop's last)
     gaps = [b - a for a, b in itertools.pairwise(rate)]
     # the first one at the start, the next at its due time plus the hold-back, then 10 ms
@@ -181,7 +193,7 @@ def test_without_the_kernel_sender_the_loop_sends_the_keepalives(tmp_path: Path,
     clock = FakeClock(base=START)
     medium = Medium(clock)
 
-    def no_bcm(channel: str, monotonic: object) -> FakeKernel:
+    def no_bcm(channel: str, monotonic: object) -> FakeSender:
         raise OSError(93, "Protocol not supported")
 
     service = Service(config, clock=clock, bus_factory=medium.factory, cyclic_factory=no_bcm)
@@ -235,7 +247,7 @@ def test_stop_reload_and_bus_faults_end_the_kernel_job(tmp_path: Path) -> None:
     assert fake.running
     service.reload()  # a new pipeline: the old one's keep-alives stop
     assert not fake.running
-    run_until(service, clock, START + 0.31)
+    run_until(service, clock, clock.time() + 0.15)  # (an idle wait lasts up to 0.5 s)
     assert fake.running
     service.stop()
     assert not fake.running
@@ -264,6 +276,46 @@ def test_planned_keepalives_are_what_advance_emits_and_change_nothing(tmp_path: 
     assert Cause.TICK  # (the Cause the service gives them)
 
 
+def test_planned_diag_pages_are_what_advance_emits_and_change_nothing(tmp_path: Path) -> None:
+    config = make_config(tmp_path)
+    pipeline = Pipeline(config)
+    pipeline.start(START)
+    for frame in stream(0.02, fill, lambda t: 1.0):
+        pipeline.process(frame)
+    assert pipeline.planned_diag(5) == []  # pairs are fresh: nothing is planned
+    pipeline.advance(T0 + 0.04)  # stale now
+    pipeline.note_tx_dropped()  # a sticky health bit: on the next page 0 only
+    plan = pipeline.planned_diag(85)
+    assert plan == pipeline.planned_diag(85)
+    out = [f for f in pipeline.advance(plan[-1].timestamp_s) if f.arbitration_id == DIAG_ID]
+    assert plan == out
+    zeros = [f.data for f in out if f.data[0] & 0x0F == 0]
+    assert zeros[0][1] != zeros[1][1] and len({data[1] for data in zeros[1:]}) == 1
+
+
+def test_a_diag_page_that_changed_under_the_kernel_job_goes_out_from_the_loop_after_it(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Idle, a counter that changes (a frame the loop could not send) changes the pages the
+    kernel cycles: the pages it sent stand, the job stops, the loop sends the new ones and
+    hands them to a new job; the alive counter steps by one throughout."""
+    caplog.set_level(logging.INFO, logger="rtrate.daemon")
+    service, clock, medium, fake = _kernel_service(tmp_path)
+    run_until(service, clock, START + 0.3)
+    keepalives, pages = service._jobs
+    assert keepalives.cycle and pages.cycle
+    service.pipeline.note_tx_dropped()  # DIAG_TxDropped and the sticky bit change
+    run_until(service, clock, clock.time() + 1.2)
+    service.stop()
+    diag = [(t, bytes(m.data)) for t, m in medium.sent if m.arbitration_id == DIAG_ID]
+    assert all(((b[1][6] & 0x0F) - (a[1][6] & 0x0F)) % 16 == 1 for a, b in itertools.pairwise(diag))
+    assert [data[0] & 0x0F for _, data in diag] == [i % 5 for i in range(len(diag))]
+    page2 = [data[3] for _, data in diag if data[0] & 0x0F == 2]  # DIAG_TxDropped, low byte
+    assert page2[0] == 0 and page2[-1] == 1
+    assert len(fake.jobs) == 3 and fake.jobs[-1][1] == DIAG_ID  # a new job with the new pages
+    assert "changed under the kernel's job" in caplog.text and "out of step" not in caplog.text
+    assert service.stats.tx_frames == len(medium.sent)
+
+
 def test_a_pipeline_failure_or_a_handover_out_of_step_stops_the_kernel_job(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
     service, clock, medium, fake = _kernel_service(tmp_path)
@@ -276,15 +328,16 @@ def test_a_pipeline_failure_or_a_handover_out_of_step_stops_the_kernel_job(
         raise RuntimeError("estimator bug")
 
     monkeypatch.setattr(failing, "advance", broken)
-    run_until(service, clock, START + 0.3)
+    run_until(service, clock, clock.time() + 0.6)  # (an idle wait lasts up to 0.5 s)
     assert service.pipeline is not failing and service.stats.pipeline_errors == 1
     assert "pipeline failed" in caplog.text
     # the new pipeline's keep-alives go to the kernel again; a frame it did not plan ends it
-    run_until(service, clock, START + 0.45)
-    assert fake.running and service._cycle
+    run_until(service, clock, clock.time() + 0.15)
+    keepalives, pages = service._jobs
+    assert fake.running and keepalives.cycle and pages.cycle
     wrong = service.pipeline.planned_keepalives(1)[0]._replace(data=bytes(8))
     service._emit([wrong], Cause.TICK)
-    assert not fake.running and not service._cycle
+    assert not fake.running and not keepalives.cycle and not pages.cycle
     assert "handover out of step" in caplog.text
     assert medium.sent_frames(RATE_ID)[-1].data == bytes(8)  # sent by the loop instead
 
@@ -299,8 +352,9 @@ def test_a_stalled_loop_takes_over_what_the_kernel_sent_meanwhile_without_a_rest
     service.stop()
     rate = [(t, bytes(m.data)) for t, m in medium.sent if m.arbitration_id == RATE_ID][:-1]
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(rate)]
-    # (the first at the start, the next at its due time plus the hold-back, then 10 ms)
-    assert len(rate) >= 249 and max(gaps[1:]) == pytest.approx(0.010, abs=1e-6)
+    # (the first at the start, the next at its due time plus the hold-back, then 10 ms; the
+    # job restarted after the stall on the fake clock, whose sums at epoch are µs apart)
+    assert len(rate) >= 249 and max(gaps[1:]) == pytest.approx(0.010, abs=1e-5)
     # the pipeline emitted every keep-alive the kernel sent, once: the counter steps by one
     assert all(((b[1][6] & 0x0F) - (a[1][6] & 0x0F)) % 16 == 1 for a, b in itertools.pairwise(rate))
     assert service.stats.kernel_keepalives >= len(rate) - 6

@@ -406,6 +406,8 @@ def test_live_samples_beyond_the_sensor_ranges_are_rejected_counted_and_never_pu
     assert "rejected 160 (beyond sensor range 160)" in status  # 110 PI + 50 PD frames
     diag = cantools.database.load_file(DBC).get_message_by_name("RTRATE_DIAG")
     page1 = [diag.decode(f.data, decode_choices=False) for f in live
-             if f.arbitration_id == 0x18FF6190 and f.timestamp_s == T0 + 0.1 and f.data[0] & 0x0F == 1]
-    # at 100 ms: the PI frames from 40 ms on (the PD frame at 100.4 ms comes later)
-    assert [(p["DIAG_RxSensorFrames"], p["DIAG_RxRejected"]) for p in page1] == [(140, 60)]
+             if f.arbitration_id == 0x18FF6190 and f.timestamp_s == T0 + 0.14 and f.data[0] & 0x0F == 1]
+    # page 1 at 140 ms reports its cycle's snapshot, taken at page 0 at 120 ms: PI from 40 ms
+    # on and PD from 100.4 ms on rejected (80 + 20; the PI frame at 120 ms comes after the
+    # page), 40 PI and 100 PD accepted
+    assert [(p["DIAG_RxSensorFrames"], p["DIAG_RxRejected"]) for p in page1] == [(140, 100)]

@@ -111,17 +111,18 @@ def test_initialising_keepalive_before_the_first_pair() -> None:
     assert raw["RATE_DpDt"] == 0xFFFF and raw["RATE_Pressure"] == 0xFFFF
 
 
-def test_diag_pages_every_100_ms_decode_with_cantools() -> None:
-    frames = stream(0.25, lambda t: 200.0, lambda t: 1.0)
+def test_diag_pages_every_20_ms_each_every_100_ms_decode_with_cantools() -> None:
+    frames = stream(0.21, lambda t: 200.0, lambda t: 1.0)
     _, out = run(frames)
     diag = [f for f in out if f.arbitration_id == DIAG_ID]
-    assert [round(f.timestamp_s - T0, 4) for f in diag] == [0.1] * 5 + [0.2] * 5
+    assert [round(f.timestamp_s - T0, 4) for f in diag] == [round(0.02 * n, 4) for n in range(1, 11)]
     pages = [DIAG.decode(f.data, decode_choices=False) for f in diag]
     assert [p["DIAG_Page"] for p in pages] == [0, 1, 2, 3, 4] * 2
     assert pages[0]["DIAG_Estimator"] == 0
     assert pages[0]["DIAG_TimeConstant"] == pytest.approx(1e3 / (K * 200e3), abs=0.002)
-    # frames accepted before t = 0.2 s: 200 PI + 200 PD (the one at 0.2 s itself comes after)
-    assert pages[6]["DIAG_RxSensorFrames"] == 400
+    # a cycle's pages report the snapshot of its page 0: frames accepted before t = 0.12 s,
+    # 120 PI + 120 PD (the one at 0.12 s itself comes after)
+    assert pages[6]["DIAG_RxSensorFrames"] == 240
     assert pages[6]["DIAG_RxRejected"] == 0
     assert (pages[9]["DIAG_RxOverflow"], pages[9]["DIAG_RxShed"], pages[9]["DIAG_TxLate"]) == (0, 0, 0)
 

@@ -44,7 +44,7 @@ def test_replay_output_decodes_with_cantools_and_matches_the_csv(tmp_path: Path)
     summary = replay(log, CONFIG, output=out, csv_path=csv)
     assert summary.sensor_frames == summary.accepted == 600
     assert summary.outputs_by_status == {"VALID": 300, "INITIALISING": 1}
-    assert summary.diag_frames == 5 * 2  # five pages at 0.1 s and 0.2 s (the log ends before 0.3 s)
+    assert summary.diag_frames == 14  # a page every 20 ms, 0.02 to 0.28 s (the log ends before 0.3 s)
     rows = csv.read_text().splitlines()
     assert rows[0] + "\n" == CSV_HEADER
     frames = [line for line in out.read_text().splitlines() if "0CFF6090#" in line]
@@ -225,8 +225,9 @@ def test_a_failed_run_leaves_no_half_output_under_the_final_names(tmp_path: Path
 
 def test_replay_sends_keepalives_and_diag_through_a_silence_longer_than_the_jump_limit(
         tmp_path: Path) -> None:
-    """As the daemon's idle ticks do: INVALID_INPUT every 10 ms and DIAG every 100 ms on their
-    grids until the hold-back before the frame that ends the silence; that frame restarts."""
+    """As the daemon's idle ticks do: INVALID_INPUT every 10 ms and a DIAG page every 20 ms on
+    their grids until the hold-back before the frame that ends the silence; that frame
+    restarts."""
     frames = stream(2.56, lambda t: 200.0, lambda t: 1.0, skip=lambda t: 0.030 <= t < 2.530)
     out, csv = tmp_path / "out.log", tmp_path / "out.csv"
     replay(write_candump(frames, tmp_path / "in.log"), CONFIG, output=out, csv_path=csv)
@@ -236,7 +237,8 @@ def test_replay_sends_keepalives_and_diag_through_a_silence_longer_than_the_jump
     assert invalid == [round(0.0344 + 0.01 * k, 6) for k in range(250)]
     diag = sorted({round(float(line[1:18]) - T0, 6) for line in out.read_text().splitlines()
                    if "18FF6190#" in line})
-    assert diag == [round(0.1 * n, 6) for n in range(1, 26)]
+    # pages before 2.530 − 0.002 s, then the restarted clock's first at 2.53 + 0.02 s
+    assert diag == [round(0.02 * n, 6) for n in range(1, 127)] + [2.55]
     after = [(round(float(r[0]) - T0, 6), r[-1]) for r in rows if float(r[0]) >= T0 + 2.53]
     assert after[0] == (2.53, "INITIALISING") and after[1][1] == "VALID"
 
@@ -248,16 +250,16 @@ def test_a_long_silence_is_handed_out_a_second_at_a_time() -> None:
     pipeline.start(T0)
     chunks = pipeline.idle_frames(T0 + 600.0)
     first = list(itertools.islice(chunks, 3))  # lazily: the ten minutes are not computed up front
-    # a second of schedule (both ends included): 101 keep-alives and 10 × 5 DIAG pages each
-    assert [len(c) for c in first] == [151, 151, 151]
-    # at 3 s the keep-alive, then the five DIAG pages (the fixed order at one instant)
-    assert [(round(f.timestamp_s - T0, 6), f.arbitration_id) for f in first[2][-9:]] == (
-        [(3.0, 0x0CFF6090)] + [(3.0, 0x18FF6190)] * 5 + [(3.01, 0x0CFF6090), (3.02, 0x0CFF6090),
-                                                         (3.03, 0x0CFF6090)])
+    # a second of schedule (both ends included): 101 keep-alives and 50 or 51 DIAG pages
+    assert [len(c) for c in first] == [151, 152, 151]
+    # at one instant the keep-alive, then the DIAG page (the fixed order)
+    assert [(round(f.timestamp_s - T0, 6), f.arbitration_id) for f in first[2][-6:]] == [
+        (3.0, 0x0CFF6090), (3.0, 0x18FF6190), (3.01, 0x0CFF6090), (3.02, 0x0CFF6090),
+        (3.02, 0x18FF6190), (3.03, 0x0CFF6090)]
     sizes = [len(c) for c in chunks]
-    assert max(sizes) <= 156  # 101 keep-alives and at most 11 DIAG periods
-    # keep-alives at 0.01 .. 599.99 s, DIAG at 0.1 .. 599.9 s: before 600 s − max_skew
-    assert sum(sizes) == 59_999 + 5_999 * 5 - 3 * 151
+    assert max(sizes) <= 152  # 101 keep-alives and at most 51 DIAG pages
+    # keep-alives at 0.01 .. 599.99 s, DIAG pages at 0.02 .. 599.98 s: before 600 s − max_skew
+    assert sum(sizes) == 59_999 + 29_999 - (151 + 152 + 151)
     assert list(pipeline.idle_frames(T0 + 600.0)) == []  # now only a frame restarts it
 
 
@@ -265,9 +267,10 @@ def test_a_minute_of_silence_costs_the_frames_the_daemon_would_send(tmp_path: Pa
     frames = stream(0.03, lambda t: 200.0, lambda t: 1.0)
     frames += [f._replace(timestamp_s=round(f.timestamp_s + 60.0, 6)) for f in stream(0.03, lambda t: 200.0, lambda t: 1.0)]
     summary = replay(write_candump(frames, tmp_path / "in.log"), CONFIG)
-    # keep-alives at 34.4 ms + k · 10 ms and DIAG at n · 100 ms, before 60 s − max_skew
+    # keep-alives at 34.4 ms + k · 10 ms and DIAG pages at n · 20 ms, before 60 s − max_skew;
+    # then the restarted clock's first page, at 60.02 s
     assert summary.outputs_by_status["INVALID_INPUT"] == 5997
-    assert summary.diag_frames == 599 * 5
+    assert summary.diag_frames == 2_999 + 1
 
 
 def test_a_gap_beyond_a_day_is_a_clock_step_not_a_silence_to_fill(tmp_path: Path) -> None:

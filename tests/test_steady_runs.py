@@ -197,8 +197,8 @@ def test_whole_recording_in_large_batches() -> None:
     pipeline.process = counted  # type: ignore[method-assign]
     for a in range(0, len(FRAMES), 1500):
         pipeline.process_many(FRAMES[a:a + 1500])
-    # the frames that end a run (a DIAG due every 100 ms, the start) and the short runs
-    assert one_by_one < 0.05 * len(FRAMES)
+    # the frames that end a run (a DIAG page due every 20 ms, the start) and the short runs
+    assert one_by_one < 0.08 * len(FRAMES)
 
 
 @pytest.mark.parametrize("config", [KALMAN, LAG_COMPENSATED], ids=["kalman", "lag-compensated"])

@@ -1,13 +1,14 @@
-"""Keep-alives from the kernel while the inputs are idle: one cyclic CAN_BCM transmit job.
+"""Idle frames from the kernel while the inputs are idle: cyclic CAN_BCM transmit jobs.
 
-Idle, the daemon's outputs are a BRAKE_RATE keep-alive every 10 ms and the RTRATE_DIAG
-pages every 100 ms. Waking every 10 ms to send a keep-alive costs more CPU than the idle
-budget on a gateway-class core (bench/README.md, "Idle"). SocketCAN's broadcast manager
-(CAN_BCM) sends a sequence of frames from a kernel timer, cycling through it. Idle, the
-keep-alives differ only in their alive counter (4 bits) and CRC, so sixteen frames repeat
-for as long as the silence lasts: the loop hands them to the kernel once, at the first idle
-keep-alive, and the job runs until a frame arrives (rtrate.daemon.service). There is no
-job's end to hand over, so the kernel's timer alone sets the keep-alives' period.
+Idle, the daemon's outputs are a BRAKE_RATE keep-alive every 10 ms and an RTRATE_DIAG page
+every 20 ms. Waking for each costs more CPU than the idle budget on a gateway-class core
+(bench/README.md, "Idle"). SocketCAN's broadcast manager (CAN_BCM) sends a sequence of
+frames from a kernel timer, cycling through it. Idle, the keep-alives differ only in their
+alive counter (4 bits) and CRC, so sixteen frames repeat for as long as the silence lasts,
+and the DIAG pages only in their page and alive counter, so eighty do: the loop hands each
+sequence to a sender of its own once, at the message's first idle frame, and the job runs
+until a frame arrives (rtrate.daemon.service). There is no job's end to hand over, so the
+kernel's timer alone sets the frames' period.
 
 What this relies on, from the kernel's net/can/bcm.c (Linux 4.x to 6.x):
 
@@ -59,9 +60,9 @@ ECHO_WAIT_S = 0.002
 # a frame is taken as possibly sent from this long before its earliest time (the stamp of
 # the frame before it is taken a little after the timer's handler ran)
 DUE_MARGIN_S = 0.0005
-STEER_PERIOD_S = 0.2  # how often a running job is re-timed (at the loop's wake-ups)
+STEER_PERIOD_S = 0.4  # how often a running job is re-timed, at most (at the loop's wake-ups)
 FIRST_STEER_S = 0.05  # the first time, this soon after the start: its latency is learnt then
-STEER_FRAMES = 40  # a phase error is taken out over this many frames (two steers' worth)
+STEER_FRAMES = 10  # a phase error is taken out over two steers' worth of frames, at least this
 STEER_STEP_S = 2e-6  # a smaller change of the interval is not worth a TX_SETUP
 SO_TIMESTAMPNS = 35  # asm-generic/socket.h (Python's socket module does not name it)
 SO_MEMINFO = 55  # asm-generic/socket.h: u32 sk_meminfo[SK_MEMINFO_VARS] (linux/sock_diag.h)
@@ -113,10 +114,12 @@ class CyclicSender:
 
     Steering: with frame j heard at s_j and the first at s_0, the phase error is
     e = s_j − (s_0 + j·T) (T the period), the latency λ the mean interval since the last
-    steer minus the interval set, and the interval set next  ival = T − λ − e/STEER_FRAMES,
-    kept within [T/2, T]: a drift of λ is taken out, and about half the error by the next
-    steer (the latency under emulation varies by tenths of a millisecond from steer to
-    steer: a harder correction overshoots).
+    steer minus the interval set, and the interval set next  ival = T − λ − e/n, with n
+    twice the frames since the last steer or until the next one at the soonest (at least
+    STEER_FRAMES), kept within [T/2, T]: a
+    drift of λ is taken out, and about half the error by the next steer (the latency under
+    emulation varies by tenths of a millisecond from steer to steer: a harder correction
+    overshoots).
     """
 
     def __init__(self, channel: str, monotonic: Callable[[], float] = time.monotonic,
@@ -203,8 +206,10 @@ class CyclicSender:
         error = last - (self._first_s + j * period)
         if not math.isfinite(error):
             return
-        # ival = T − λ − e/STEER_FRAMES, within [T/2, T]
-        interval = min(max(period - self.lag_s - error / STEER_FRAMES, 0.5 * period), period)
+        # ival = T − λ − e/n, n: two steers' worth of frames (since the last one, or until
+        # the next at the soonest), within [T/2, T]
+        spread = 2 * max(j - before, round(STEER_PERIOD_S / period), STEER_FRAMES // 2)
+        interval = min(max(period - self.lag_s - error / spread, 0.5 * period), period)
         if abs(interval - self._interval_s) >= STEER_STEP_S:
             self._setup(socket.CAN_BCM_SETTIMER, interval)
             self.steers += 1

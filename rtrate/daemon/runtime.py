@@ -71,10 +71,10 @@ class LoopTiming:
     # finished background reload. The wait ends earlier at the next periodic output (a
     # keep-alive at most every keepalive_period_s), watchdog ping or STATUS= update.
     max_wait_s: float = 0.05
-    # While the kernel sends the idle keep-alives (rtrate.daemon.bcm), the loop sleeps until
-    # the next RTRATE_DIAG pages are due, at most this long: it bounds the reaction to
-    # signals then.
-    kernel_window_s: float = 0.25
+    # While the kernel sends the idle keep-alives and RTRATE_DIAG pages (rtrate.daemon.bcm),
+    # the loop sleeps at most this long (and half of timing.timestamp_jump_s): it bounds the
+    # reaction to signals then, and how often the kernel's timers are steered.
+    kernel_window_s: float = 0.5
     status_period_s: float = 1.0
     backoff_initial_s: float = 0.1
     backoff_max_s: float = 2.0

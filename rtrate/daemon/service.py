@@ -21,20 +21,26 @@ the times of shed frames (a burst of back-dated keep-alives helps nobody). A lat
 keep-alive or DIAG page is still sent: it claims nothing about the inputs. Kernel receive-queue drops (SO_RXQ_OVFL) are counted
 and logged. None of this happens while the daemon keeps up.
 
-Idle, the kernel sends the keep-alives (``can.kernel_keepalives``, SocketCAN; the CAN_BCM of
-rtrate.daemon.bcm). A tick that emits an idle keep-alive first hands the kernel that one and
-the fifteen the output clock will emit after it (Pipeline.planned_keepalives, the
-pipeline's own frames): idle they differ only in the 4-bit alive counter, so the kernel
-cycles through the sixteen for as long as the silence lasts. The loop then wakes for the
-RTRATE_DIAG pages only (about ten wake-ups a second instead of a hundred), and at each
-wake-up the sender holds the kernel's timer to the period (CyclicSender.steer). The
-pipeline emits the kernel's frames as usual and _emit skips them (the job's sequence, then
-``_owed``); a frame that arrives, a reload, a stop or a fault stops the job and settles
-what it sent (_settle), and the pipeline is brought to where the loop's own ticks would
-have brought it, so the frames on the bus and the pipeline's outputs are the same either
-way (tests/test_daemon_kernel_keepalives.py, and on vcan). What changes: a keep-alive from
-the kernel may come before a DIAG page the pipeline emitted first (each message keeps its
-own order), and its timing is the kernel timer's.
+Idle, the kernel sends the keep-alives and the RTRATE_DIAG pages (``can.kernel_keepalives``,
+SocketCAN; the CAN_BCM of rtrate.daemon.bcm), one cyclic job per message. A tick that emits
+an idle keep-alive first hands the kernel that one and the fifteen the output clock will
+emit after it (Pipeline.planned_keepalives, the pipeline's own frames): idle they differ
+only in the 4-bit alive counter, so the kernel cycles through the sixteen for as long as
+the silence lasts. A tick that emits an idle DIAG page does the same with the next eighty
+pages (Pipeline.planned_diag: five pages, each with each alive counter; one every 20 ms,
+rtrate.pipeline.clock). The loop then wakes only for its own deadlines, at most every
+``LoopTiming.kernel_window_s`` (about twice a second instead of a hundred times), and at
+each wake-up the senders hold the kernel's timers to their periods (CyclicSender.steer).
+The pipeline emits the kernel's frames as usual and _emit skips them (the job's sequence,
+then its ``owed``); a frame that arrives, a reload, a stop or a fault stops the jobs and
+settles what they sent (_settle), and the pipeline is brought to where the loop's own
+ticks would have brought it, so the frames on the bus and the pipeline's outputs are the
+same either way (tests/test_daemon_kernel_keepalives.py, and on vcan). What changes: the
+two messages' frames may interleave otherwise than the pipeline emitted them (each message
+keeps its own order), and their timing is the kernel timers'. A DIAG counter that changes
+while the job runs (a frame the loop could not send) stops the DIAG job: the pages the
+kernel sent stand for the pipeline's of the same times, and the loop sends the new ones
+until a new job takes them.
 
 Tick rule (why live output equals replay output). A received frame goes to
 ``Pipeline.process``, which first emits the periodic frames due up to the frame's receive
@@ -52,6 +58,7 @@ output clock instead of emitting a burst of back-dated frames.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import threading
 from collections import deque
@@ -61,7 +68,7 @@ from pathlib import Path
 import can
 
 from rtrate.config.model import Config
-from rtrate.daemon.bcm import Cyclic, CyclicSender
+from rtrate.daemon.bcm import FIRST_STEER_S, Cyclic, CyclicSender
 from rtrate.daemon.bus import (
     SYS_CLASS_NET,
     BusFactory,
@@ -78,6 +85,7 @@ from rtrate.daemon.sdnotify import SdNotifier
 from rtrate.daemon.signals import Control
 from rtrate.daemon.state import Backoff, DaemonStats, ErrorBudget, LogThrottle, status_line
 from rtrate.errors import BusError, ConfigError, DbcError, RtrateError
+from rtrate.pipeline.clock import DIAG_PAGES
 from rtrate.pipeline.pipeline import Measured, Pipeline
 from rtrate.values import CanFrame, RateStatus
 
@@ -89,7 +97,44 @@ DRAIN_AGE_S = 0.001
 MAX_BATCH = 64
 CyclicFactory = Callable[[str, Callable[[], float]], Cyclic]  # (channel, monotonic clock)
 # the idle keep-alives the kernel cycles through: one per value of the 4-bit alive counter
+# (and the RTRATE_DIAG pages: each page with each alive counter)
 KERNEL_CYCLE = 16
+
+
+class KernelJob:
+    """One message's idle frames while the kernel sends them (rtrate.daemon.bcm): its sender,
+    the payloads the running job cycles through, and what a stopped one still owes."""
+
+    __slots__ = ("count_field", "cycle", "emitted", "extended", "frame_id", "length", "lenient",
+                 "owed", "period_s", "plan", "sender", "what")
+
+    def __init__(self, what: str, plan: Callable[[Pipeline, int], list[CanFrame]], length: int,
+                 lenient: bool, count_field: str) -> None:
+        """``plan``: the pipeline's next idle frames of the message; ``length``: a job's
+        frames; ``lenient``: a frame the kernel sent stands for the pipeline's of the same
+        time even if a counter in it changed meanwhile (RTRATE_DIAG, see Service._settle);
+        ``count_field``: the DaemonStats field counting the kernel's frames."""
+        self.what = what
+        self.plan = plan
+        self.length = length
+        self.lenient = lenient
+        self.count_field = count_field
+        self.sender: Cyclic | None = None  # while the bus is up and CAN_BCM works
+        self.frame_id = -1
+        self.extended = False
+        self.period_s = 0.0  # the interval of the job's frames
+        self.cycle: list[bytes] = []  # the payloads the running job cycles through ([]: none)
+        self.emitted = 0  # the job's frames the pipeline has emitted so far
+        self.owed: deque[CanFrame] = deque()  # what a stopped job sent, not yet emitted
+
+    def forget(self) -> None:
+        """No job runs from here on (what it sent is the caller's to settle)."""
+        self.cycle = []
+        self.emitted = 0
+
+    def count(self, stats: DaemonStats, frames: int) -> None:
+        """Add ``frames`` to the stats' count of this message's kernel frames."""
+        setattr(stats, self.count_field, getattr(stats, self.count_field) + frames)
 
 
 class Service:
@@ -140,11 +185,15 @@ class Service:
         self._reload_thread: threading.Thread | None = None
         self._reload_result: tuple[Config, Pipeline] | BaseException | None = None
         self._cyclic_factory = cyclic_factory
-        self._cyclic: Cyclic | None = None  # the kernel's keep-alive sender while the bus is up
-        self._cycle: list[bytes] = []  # the payloads its running job cycles through ([]: none)
-        self._cycle_emitted = 0  # the job's frames the pipeline has emitted so far
-        # frames a stopped job sent that the pipeline has yet to emit
-        self._owed: deque[CanFrame] = deque()
+        # the idle frames the kernel may send: the keep-alives, the RTRATE_DIAG pages
+        self._jobs = (
+            KernelJob("keep-alives", Pipeline.planned_keepalives, KERNEL_CYCLE, False,
+                      "kernel_keepalives"),
+            KernelJob("RTRATE_DIAG pages", Pipeline.planned_diag, DIAG_PAGES * KERNEL_CYCLE, True,
+                      "kernel_pages"),
+        )
+        self._kernel_busy = False  # a job runs, or a stopped one owes frames
+        self._first_steer = math.inf  # a wake-up soon after a job started, to learn its latency
         self._started = False
         self._stopped = False
 
@@ -248,7 +297,7 @@ class Service:
         if frame is None:
             self._tick()
         else:
-            if self._cycle or self._owed:  # the inputs are back: the loop sends again
+            if self._kernel_busy:  # the inputs are back: the loop sends again
                 self._end_job(frame.timestamp_s - self.hold_back_s)
             if self.clock.time() - frame.timestamp_s > DRAIN_AGE_S:
                 self._behind(bus, frame)  # it waited behind others: what is queued, at once
@@ -262,17 +311,24 @@ class Service:
     def _wait_s(self) -> float:
         """How long the receive may block: until the next deadline, at most max_wait_s."""
         # the next periodic frame is emitted by a tick at its due time plus the hold-back;
-        # while the kernel sends the keep-alives, the next RTRATE_DIAG pages
-        if self._cycle:
-            due = self.pipeline.clock.next_diag_s + self.hold_back_s - self.clock.time()
+        # while the kernel sends a message's idle frames, not for them (at most
+        # kernel_window_s then), and once soon after a job started (its first steer)
+        keepalives, pages = self._jobs
+        clock = self.pipeline.clock
+        if keepalives.cycle or pages.cycle:
+            due = min(math.inf if keepalives.cycle else clock.next_keepalive_s,
+                      math.inf if pages.cycle else clock.next_diag_s)
+            due += self.hold_back_s - self.clock.time()
             longest = self.timing.kernel_window_s
         else:
             due = self.pipeline.next_due_s() + self.hold_back_s - self.clock.time()
             longest = self.timing.max_wait_s
+        # idle ticks come at least twice within the jump limit (else a silence is a jump)
+        longest = min(longest, 0.5 * self.config.timing.timestamp_jump_s)
         mono = self.clock.monotonic()
         if self._watchdog_period is not None:
             due = min(due, self._next_watchdog - mono)
-        wait = min(longest, due, self._next_status - mono)
+        wait = min(longest, due, self._next_status - mono, self._first_steer - mono)
         return max(0.0, wait)
 
     def _behind(self, bus: LiveBus, first: CanFrame) -> None:
@@ -373,7 +429,8 @@ class Service:
     def _tick(self) -> None:
         now = self.clock.time() - self.hold_back_s
         jump_s = self.config.timing.timestamp_jump_s
-        if self._cycle and abs(now - self._ref_t) > jump_s:
+        running = self._jobs[0].cycle or self._jobs[1].cycle
+        if running and abs(now - self._ref_t) > jump_s:
             # a stalled loop or a clock step: the pipeline takes over what the kernel sent
             # meanwhile, not more (a step forward would be a burst of back-dated frames)
             self._end_job(None)
@@ -386,10 +443,10 @@ class Service:
             out = self._pipeline_call(lambda p: p.advance(stale_t) + p.start(now))
             self._ref_t = now
         else:
-            if self._cycle:
+            if running:
+                self._first_steer = math.inf
                 self._steer()
-            elif self._cyclic is not None:
-                self._arm(now)
+            self._arm(now)
             out = self._pipeline_call(lambda p: p.advance(now))
             self._ref_t = max(ref, now)
         self._emit(out, Cause.TICK)
@@ -432,25 +489,15 @@ class Service:
         tap = self._tap
         pair: Measured | None = None
         late: list[CanFrame] = []
-        owed = self._owed
         for index, frame in enumerate(frames):
             if tap is not None:
                 pair = pipeline.measured_of(frame) if measured is None else measured[index]
-            if (owed or self._cycle) and frame.arbitration_id == rate_id:
-                cycle = self._cycle
-                expected = owed[0].data if owed else cycle[self._cycle_emitted % len(cycle)]
-                if frame.data == expected:  # the kernel sent it (rtrate.daemon.bcm)
-                    if owed:
-                        owed.popleft()
-                    else:
-                        self._cycle_emitted += 1
-                    self.stats.tx_frames += 1
-                    self.stats.kernel_keepalives += 1
+            if self._kernel_busy and self._kernels_frame(frame):
+                if frame.arbitration_id == rate_id:
                     self.last_rate_frame = frame
-                    if tap is not None:
-                        tap.on_output(pipeline, frame, True, cause, pair)
-                    continue
-                self._kernel_mismatch(frame, expected)
+                if tap is not None:
+                    tap.on_output(pipeline, frame, True, cause, pair)
+                continue
             if frame.timestamp_s < oldest_fresh and pipeline.carries_estimate(frame):
                 late.append(frame)  # never an old input published as valid
                 if tap is not None:
@@ -479,6 +526,25 @@ class Service:
         if late:
             self._count_late(late, now)
 
+    def _kernels_frame(self, frame: CanFrame) -> bool:
+        """True if a kernel job sent ``frame`` (its job's next frame, or the next it owes):
+        counted as sent, not sent again."""
+        for job in self._jobs:
+            if frame.arbitration_id != job.frame_id or not (job.cycle or job.owed):
+                continue
+            owed, cycle = job.owed, job.cycle
+            expected = owed[0].data if owed else cycle[job.emitted % len(cycle)]
+            if frame.data != expected and not self._kernel_mismatch(job, frame, expected):
+                return False
+            if job.owed:  # (after a mismatch the job may owe what it did not before)
+                job.owed.popleft()
+            else:
+                job.emitted += 1
+            self.stats.tx_frames += 1
+            job.count(self.stats, 1)
+            return True
+        return False
+
     def _count_late(self, late: list[CanFrame], now: float) -> None:
         """Count and log (throttled, once per emit) the frames not sent as too old when due."""
         self.stats.tx_late += len(late)
@@ -488,86 +554,99 @@ class Service:
                            "the loop fell behind); %d late so far", len(late), late[0].arbitration_id,
                            (now - late[0].timestamp_s) * 1e3, self.stats.tx_late)
 
-    # -- keep-alives from the kernel (rtrate.daemon.bcm) --------------------------------
+    # -- idle frames from the kernel (rtrate.daemon.bcm) ---------------------------------
     def _arm(self, now: float) -> None:
-        """Hand the idle keep-alives to the kernel, from the one this tick (to ``now``) emits
-        on: that one and the next KERNEL_CYCLE − 1, which the kernel cycles through until
-        the job is stopped (idle they differ only in their alive counter).
+        """Hand a message's idle frames to the kernel, from the one this tick (to ``now``)
+        emits on: that one and the job's next length − 1 (Pipeline.planned_keepalives or
+        planned_diag), which the kernel cycles through until the job is stopped (idle they
+        differ only in their alive counter, and a DIAG page in its page).
 
-        Nothing changes on the bus but who sends: the job's frames are the pipeline's own
-        (Pipeline.planned_keepalives), skipped by _emit as the pipeline emits them. The loop
-        then wakes for the RTRATE_DIAG pages only (_wait_s). The job starts before the tick's
-        other frames are sent, so the keep-alive keeps its period whatever they cost. Only
-        one keep-alive may be due by ``now`` (a loop that fell further behind sends them
+        Nothing changes on the bus but who sends: the job's frames are the pipeline's own,
+        skipped by _emit as the pipeline emits them. With both jobs running the loop wakes
+        only for its own deadlines (_wait_s). A job starts before the tick's other frames
+        are sent, so its frames keep their period whatever they cost. Only one of the
+        message's frames may be due by ``now`` (a loop that fell further behind sends them
         itself).
         """
-        pipeline, cyclic = self.pipeline, self._cyclic
-        if cyclic is None or self._bus is None:
+        if self._bus is None:
             return
-        skip = len(self._owed)  # a stopped job's frames the pipeline has yet to emit
-        probe = pipeline.planned_keepalives(skip + 2)[skip:]  # (cheap, to rule out a tick)
-        if len(probe) < 2 or not probe[0].timestamp_s <= now < probe[1].timestamp_s:
-            return
-        cycle = [frame.data for frame in pipeline.planned_keepalives(skip + KERNEL_CYCLE)[skip:]]
-        try:
-            cyclic.start(pipeline.rate_frame_id, pipeline.rate_frame_extended, cycle,
-                         self.config.timing.keepalive_period_s)
-        except OSError as err:
-            self._kernel_failed(err)
-            return
-        self._cycle = cycle  # _emit skips the first one in this tick: the kernel sent it
-        self._cycle_emitted = 0
+        pipeline = self.pipeline
+        for job in self._jobs:
+            if job.sender is None or job.cycle:
+                continue
+            skip = len(job.owed)  # a stopped job's frames the pipeline has yet to emit
+            probe = job.plan(pipeline, skip + 2)[skip:]  # (cheap, to rule out a tick)
+            if len(probe) < 2 or not probe[0].timestamp_s <= now < probe[1].timestamp_s:
+                continue
+            cycle = [frame.data for frame in job.plan(pipeline, skip + job.length)[skip:]]
+            try:
+                job.sender.start(probe[0].arbitration_id, probe[0].is_extended_id, cycle,
+                                 probe[1].timestamp_s - probe[0].timestamp_s)
+                self._first_steer = self.clock.monotonic() + FIRST_STEER_S
+            except OSError as err:
+                self._kernel_failed(err)
+                return
+            job.frame_id, job.extended = probe[0].arbitration_id, probe[0].is_extended_id
+            job.period_s = probe[1].timestamp_s - probe[0].timestamp_s
+            job.cycle = cycle  # _emit skips the first one in this tick: the kernel sent it
+            job.emitted = 0
+            self._kernel_busy = True
 
     def _steer(self) -> None:
-        """Let the sender hold the kernel's timer to the keep-alive period."""
-        cyclic = self._cyclic
-        if cyclic is None:
-            return
-        try:
-            cyclic.steer()
-        except OSError as err:
-            self._kernel_failed(err)
+        """Let the senders hold the kernel's timers to their periods."""
+        for job in self._jobs:
+            if job.sender is not None and job.cycle:
+                try:
+                    job.sender.steer()
+                except OSError as err:
+                    self._kernel_failed(err)
+                    return
 
     def _end_job(self, upto_s: float | None) -> None:
-        """Stop the kernel's job (if one runs), bring the pipeline level with what it sent
+        """Stop the kernel's jobs (if any run), bring the pipeline level with what they sent
         (:meth:`_settle`), and advance it to ``upto_s`` (a frame arrived: its kernel stamp
         minus the hold-back; a reload or a stop: now minus the hold-back; None: only over
         what the kernel sent). The pipeline so goes where the loop's own ticks would have
         taken it by then (each periodic frame at its due time plus the hold-back): the frame
-        that ended the job comes after what they would have emitted and before what they
+        that ended the jobs comes after what they would have emitted and before what they
         would not, as without the kernel; and at least over what the kernel sent.
         """
-        if not self._cycle and not self._owed:
+        if not self._kernel_busy:
             return
-        self._settle(self._cyclic)
-        owed = self._owed
+        for job in self._jobs:
+            self._settle(job, job.sender)
         upto = upto_s
-        if owed:
-            upto = owed[-1].timestamp_s if upto is None else max(upto, owed[-1].timestamp_s)
-        if upto is None:
-            return
-        target = upto
-        self._emit(self._pipeline_call(lambda p: p.advance(target)), Cause.TICK)
-        self._ref_t = max(self._ref_t, target)
-        if owed:
-            log.error("the pipeline did not emit the %d keep-alives the kernel sent ahead of "
-                      "it; the alive counter on the bus is ahead by as many", len(owed))
-            owed.clear()
+        for job in self._jobs:
+            if job.owed:
+                last = job.owed[-1].timestamp_s
+                upto = last if upto is None else max(upto, last)
+        if upto is not None:
+            target = upto
+            self._emit(self._pipeline_call(lambda p: p.advance(target)), Cause.TICK)
+            self._ref_t = max(self._ref_t, target)
+        for job in self._jobs:
+            if job.owed:
+                log.error("the pipeline did not emit the %d %s the kernel sent ahead of it; the "
+                          "alive counter on the bus is ahead by as many", len(job.owed), job.what)
+                job.owed.clear()
+        self._kernel_busy = False
+        self._first_steer = math.inf
 
-    def _settle(self, cyclic: Cyclic | None) -> None:
-        """Stop the running job and settle what it sent.
+    def _settle(self, job: KernelJob, cyclic: Cyclic | None, at: CanFrame | None = None) -> None:
+        """Stop the job (if it runs) and settle what it sent.
 
         The pipeline emitted the job's first ``emitted`` frames, the kernel sent ``sent``.
         Fewer sent (the kernel's timer lagged the output clock): the rest go out now, late
-        (a keep-alive claims nothing about the inputs). More sent: ``_owed`` gets those the
-        pipeline has yet to emit (its planned keep-alives), and _emit counts them as the
-        kernel's when it does.
+        (a keep-alive or a DIAG page claims nothing about the inputs). More sent: the job's
+        ``owed`` gets those the pipeline has yet to emit (its planned frames; ``at``: the one
+        being emitted now, when a DIAG page differed, and the job's period after it), and
+        _emit counts them as the kernel's when it does.
         """
-        cycle = self._cycle
+        cycle = job.cycle
         if not cycle:
             return
-        emitted = self._cycle_emitted
-        self._forget_job()
+        emitted = job.emitted
+        job.forget()
         sent, ambiguous, failure = emitted, False, None
         if cyclic is not None:
             try:
@@ -577,27 +656,35 @@ class Service:
         if ambiguous:
             self.stats.kernel_ambiguous += 1
             self._throttle.log("kernel-stop", self.clock.monotonic(), logging.INFO,
-                               "stopped the kernel's keep-alives at the instant one was due: "
+                               "stopped a kernel job at the instant one of its frames was due: "
                                "counted as sent (%d such stops)", self.stats.kernel_ambiguous)
         pipeline = self.pipeline
         for index in range(sent, emitted):
-            self._send_late(CanFrame(self.clock.time(), pipeline.rate_frame_id,
-                                     cycle[index % len(cycle)], pipeline.rate_frame_extended,
-                                     pipeline.channel))
+            self._send_late(job, CanFrame(self.clock.time(), job.frame_id, cycle[index % len(cycle)],
+                                          job.extended, pipeline.channel))
         if sent > emitted:
-            owed = self._owed
-            ahead = pipeline.planned_keepalives(len(owed) + sent - emitted)[len(owed):]
-            if [frame.data for frame in ahead] == [cycle[i % len(cycle)] for i in range(emitted, sent)]:
+            owed = job.owed
+            kernel = [cycle[i % len(cycle)] for i in range(emitted, sent)]
+            if at is not None:
+                ahead = [at._replace(timestamp_s=at.timestamp_s + k * job.period_s)
+                         for k in range(len(kernel))]
+            else:
+                ahead = job.plan(pipeline, len(owed) + sent - emitted)[len(owed):]
+            if [frame.data for frame in ahead] == kernel:
                 owed.extend(ahead)
-            else:  # (the pipeline's idle keep-alives changed under a running job: a bug)
-                log.error("the kernel sent %d keep-alives the pipeline does not plan; the alive "
-                          "counter on the bus is ahead by as many", sent - emitted)
+            elif job.lenient and len(ahead) == len(kernel):
+                # a counter changed as the job ended (a send that failed meanwhile): the pages
+                # the kernel sent stand for the pipeline's of the same times
+                owed.extend(frame._replace(data=data) for frame, data in zip(ahead, kernel))
+            else:  # (the pipeline's idle frames changed under a running job: a bug)
+                log.error("the kernel sent %d %s the pipeline does not plan; the alive counter "
+                          "on the bus is ahead by as many", sent - emitted, job.what)
         if failure is not None:
             self._kernel_failed(failure)
 
-    def _send_late(self, frame: CanFrame) -> None:
-        """Send a keep-alive _emit took for the kernel's when the kernel did not send it."""
-        self.stats.kernel_keepalives -= 1
+    def _send_late(self, job: KernelJob, frame: CanFrame) -> None:
+        """Send a frame _emit took for the kernel's when the kernel did not send it."""
+        job.count(self.stats, -1)
         bus = self._bus
         sent = False
         if bus is not None:
@@ -610,55 +697,75 @@ class Service:
             self.stats.tx_dropped += 1
             self.pipeline.note_tx_dropped()
 
-    def _kernel_mismatch(self, frame: CanFrame, expected: bytes) -> None:
-        """The pipeline emitted a BRAKE_RATE frame other than the kernel's next one (a bug):
-        stop the kernel's job; the loop sends from here on."""
-        log.error("kernel keep-alive handover out of step: the pipeline emitted %s at %.6f, the "
-                  "kernel has %s; the kernel's job is stopped", frame.data.hex(),
+    def _kernel_mismatch(self, job: KernelJob, frame: CanFrame, expected: bytes) -> bool:
+        """The pipeline emitted a frame other than the kernel's next one of its job; True if
+        ``frame`` is then the kernel's (a DIAG page the kernel sent, see :meth:`_settle`).
+
+        For the keep-alives that is a bug: the job is stopped, and the loop sends from here
+        on. A DIAG page differs when a counter changed while the job ran (a send that
+        failed): the job is settled, and the pipeline's pages go out from the next one the
+        kernel did not send."""
+        if job.lenient and not job.owed:
+            log.info("RTRATE_DIAG changed under the kernel's job (page %s at %.6f, the kernel "
+                     "had %s): the job is stopped", frame.data.hex(), frame.timestamp_s,
+                     expected.hex())
+            self._settle(job, job.sender, frame)
+            return bool(job.owed)
+        if job.lenient:
+            return True
+        log.error("kernel %s handover out of step: the pipeline emitted %s at %.6f, the "
+                  "kernel has %s; the kernel's jobs are stopped", job.what, frame.data.hex(),
                   frame.timestamp_s, expected.hex())
         self._abandon_job()
+        return False
 
     def _abandon_job(self) -> None:
-        """Stop the kernel's job without settling what it sent (its pipeline is gone)."""
-        self._owed.clear()
-        running, cyclic = bool(self._cycle), self._cyclic
-        self._forget_job()
-        if running and cyclic is not None:
-            try:
-                cyclic.stop()
-            except OSError as err:
-                self._kernel_failed(err)
-
-    def _forget_job(self) -> None:
-        """No job runs from here on (what it sent is the caller's to settle)."""
-        self._cycle = []
-        self._cycle_emitted = 0
+        """Stop the kernel's jobs without settling what they sent (their pipeline is gone)."""
+        for job in self._jobs:
+            job.owed.clear()
+            running, cyclic = bool(job.cycle), job.sender
+            job.forget()
+            if running and cyclic is not None:
+                try:
+                    cyclic.stop()
+                except OSError as err:
+                    self._kernel_failed(err)
+        self._kernel_busy = False
 
     def _open_cyclic(self) -> None:
-        if not self.settings.kernel_keepalives or self._cyclic is not None:
+        if not self.settings.kernel_keepalives or self._jobs[0].sender is not None:
             return
+        senders: list[Cyclic] = []
         try:
-            self._cyclic = self._cyclic_factory(self.settings.channel, self.clock.monotonic)
+            for _ in self._jobs:
+                senders.append(self._cyclic_factory(self.settings.channel, self.clock.monotonic))
         except OSError as err:
+            for sender in senders:
+                sender.close()
             self._throttle.log("kernel-open", self.clock.monotonic(), logging.WARNING,
                                "keep-alives from the kernel are not available on %s (%s): the "
                                "loop sends them", self.settings.channel, err)
+            return
+        for job, sender in zip(self._jobs, senders):
+            job.sender = sender
 
     def _close_cyclic(self) -> None:
-        """Close the kernel's sender (with the bus, or after a failure); what its job sent
-        is settled first, and the pipeline's later ticks emit those frames as sent."""
-        cyclic = self._cyclic
-        if cyclic is None:
-            return
-        self._cyclic = None
-        self._settle(cyclic)
-        try:
-            cyclic.close()
-        except OSError as err:
-            log.debug("closing the kernel's keep-alive sender: %s", err)
+        """Close the kernel's senders (with the bus, or after a failure); what their jobs
+        sent is settled first, and the pipeline's later ticks emit those frames as sent."""
+        for job in self._jobs:
+            cyclic = job.sender
+            if cyclic is None:
+                continue
+            job.sender = None
+            self._settle(job, cyclic)
+            try:
+                cyclic.close()
+            except OSError as err:
+                log.debug("closing the kernel's sender: %s", err)
+        self._kernel_busy = any(job.owed for job in self._jobs)
 
     def _kernel_failed(self, err: OSError) -> None:
-        """A CAN_BCM call failed: the loop sends the keep-alives until the bus is reopened."""
+        """A CAN_BCM call failed: the loop sends the idle frames until the bus is reopened."""
         self._throttle.log("kernel-failed", self.clock.monotonic(), logging.WARNING,
                            "keep-alives from the kernel failed on %s (%s): the loop sends them",
                            self.settings.channel, err)

@@ -28,6 +28,7 @@ class DaemonStats:
     shed: int = 0  # sensor frames too old when read: skipped unprocessed (the loop was behind)
     tx_late: int = 0  # frames too old when due to be sent: not sent (see Service._emit)
     kernel_keepalives: int = 0  # keep-alives the kernel sent for the loop (CAN_BCM)
+    kernel_pages: int = 0  # RTRATE_DIAG pages the kernel sent for the loop (CAN_BCM)
     kernel_ambiguous: int = 0  # kernel jobs stopped without knowing if their last frame went out
 
 

@@ -1,4 +1,5 @@
-"""Diagnostics → RTRATE_DIAG payloads: five multiplexed pages per diag period (CAN-MATRIX.md).
+"""Diagnostics → RTRATE_DIAG payloads: five multiplexed pages, each once per diag period,
+spread over it (rtrate.pipeline.clock; CAN-MATRIX.md).
 
     page 0  DIAG_Estimator, DIAG_Health, DIAG_Reynolds, DIAG_TimeConstant
     page 1  DIAG_RxSensorFrames, DIAG_RxRejected, DIAG_LostFrames        (running totals)
@@ -103,22 +104,38 @@ class DiagEncoder:
         self._pages = tuple(pages)
         self._e2e = E2EStamp(layout, "DIAG", data_id, e2e_enabled, 0)
         self.layout = layout
-        self._last: tuple[DiagSnapshot, list[int]] | None = None  # a snapshot and its words
+        # per page, the last snapshot it was encoded from and its word
+        self._last: list[tuple[DiagSnapshot, int] | None] = [None] * len(pages)
+
+    def encode_page(self, page: int, snapshot: DiagSnapshot) -> bytes:
+        """Page ``page``'s payload for ``snapshot`` (advances the alive counter).
+
+        Idle, every period reports the same snapshot: the page's word of the last one is
+        kept, and only the alive counter and CRC are new (tests/test_codec.py checks the
+        outputs against a fresh encoder's)."""
+        last = self._last[page]
+        if last is not None and last[0] == snapshot:
+            word = last[1]
+        else:
+            base, fields = self._pages[page]
+            word = self._page_word(base, fields, snapshot)
+            self._last[page] = (snapshot, word)
+        return self._e2e.stamp(word)
 
     def encode(self, snapshot: DiagSnapshot) -> list[bytes]:
-        """The five page payloads for ``snapshot`` (advances the alive counter five times).
+        """The five page payloads for ``snapshot``, in page order (five alive counters)."""
+        return [self.encode_page(page, snapshot) for page in range(len(self._pages))]
 
-        Idle, every period reports the same snapshot: the words of the last one are kept,
-        and only the alive counters and CRCs are new (tests/test_matrix_diag.py checks
-        the outputs against a fresh encoder's)."""
-        last = self._last
-        if last is not None and last[0] == snapshot:
-            words = last[1]
-        else:
-            words = [self._page_word(base, fields, snapshot) for base, fields in self._pages]
-            self._last = (snapshot, words)
-        stamp = self._e2e.stamp
-        return [stamp(word) for word in words]
+    def peek(self, pages: list[tuple[int, DiagSnapshot]]) -> list[bytes]:
+        """The payloads the next calls of :meth:`encode_page` with these pages and snapshots
+        will give, without advancing the alive counter (what the kernel is handed to send
+        ahead, rtrate.daemon.bcm)."""
+        stamp = self._e2e
+        start = stamp.next_counter
+        try:
+            return [self.encode_page(page, snapshot) for page, snapshot in pages]
+        finally:
+            stamp.next_counter = start
 
     @staticmethod
     def _page_word(base: int, fields: tuple[_DiagField, ...], snapshot: DiagSnapshot) -> int:

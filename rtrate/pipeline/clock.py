@@ -5,7 +5,7 @@ schedule is kept in whole microseconds, the resolution of every log rtrate reads
 writes (candump -L prints 6 decimals; rtrate.logs rounds python-can's formats to 1 µs):
 with t0 the start, t_pair the last valid pair's PD timestamp, µ(t) = round(t · 10⁶)::
 
-    DIAG due        = t0 + n · diag_period                      n = 1, 2, …
+    DIAG page due   = t0 + ⌊n · µ(diag_period)/5⌋ µs             n = 1, 2, …, page (n − 1) mod 5
     keep-alive due  = µ(t_pair) + stale_timeout                  while pairs flow
                     = t_idle + k · keepalive_period              otherwise, k = 0, 1, …
                       (t_idle: t0, or the instant the inputs went stale)
@@ -18,8 +18,11 @@ float a log's ``1700000000.100000`` parses to, so "due at the same instant as a 
 "two frames due at one instant" is decided on the same integers whether the log's stamps
 are absolute (candump) or relative to its start (.asc).
 
-Frames due at one instant come out in this fixed order: the inputs' RESET (when they went
-stale then), the BRAKE_RATE keep-alive, the RTRATE_DIAG pages 0 to 4; the periodic frames
+The five RTRATE_DIAG pages are spread over the period, one every diag_period/5 (20 ms by
+default), each page every diag_period: idle, the kernel can then send them from one cyclic
+job at a fixed interval as it sends the keep-alives (rtrate.daemon.bcm), and the bus gets
+no burst. Frames due at one instant come out in this fixed order: the inputs' RESET (when
+they went stale then), the BRAKE_RATE keep-alive, the RTRATE_DIAG page; the periodic frames
 due at a received frame's timestamp come before that frame's own estimate (the pipeline
 ticks the clock before it decodes the frame).
 
@@ -49,22 +52,25 @@ class DueKind(Enum):
 
     RESET = "reset"  # forget the inputs (pairs, decoder counters, estimator)
     KEEPALIVE = "keepalive"  # a BRAKE_RATE marker frame with ``status``
-    DIAG = "diag"  # the RTRATE_DIAG pages
+    DIAG = "diag"  # an RTRATE_DIAG page
 
 
 class Due(NamedTuple):
-    """One thing due at ``t_s``: ``status`` is a keep-alive's RATE_Status (else unused),
-    ``inputs_stale`` whether no pair arrived since the start or the last reset (for DIAG)."""
+    """One thing due at ``t_s``: ``status`` is a keep-alive's RATE_Status (else unused);
+    for DIAG, ``inputs_stale`` whether no pair arrived since the start or the last reset and
+    ``page`` the RTRATE_DIAG page (0 to 4)."""
 
     kind: DueKind
     t_s: float
     status: RateStatus = RateStatus.INITIALISING
     inputs_stale: bool = False
+    page: int = 0
 
 
 _NOTHING: tuple[Due, ...] = ()
 _RESET, _KEEPALIVE, _DIAG = DueKind.RESET, DueKind.KEEPALIVE, DueKind.DIAG
 _US = 1e6  # the schedule's grid: whole microseconds
+DIAG_PAGES = 5  # RTRATE_DIAG's pages (rtrate.matrix.diag), spread over its period
 _ONE_US = 1e-6
 
 
@@ -100,7 +106,7 @@ class OutputClock:
         self.last_t = 0.0  # the latest frame's timestamp (or the start's)
         self._last_pair_t: float | None = None  # None: no valid pair since start/reset
         self._start_us = 0  # t0, the DIAG schedule's anchor
-        self._diag_n = 1  # the next DIAG is t0 + n · diag_period
+        self._diag_n = 1  # the next DIAG page is t0 + ⌊n · diag_period/5⌋, page (n − 1) mod 5
         self._idle_us = 0  # t_idle, the idle keep-alives' anchor
         self._idle_k = 0  # the next idle keep-alive is t_idle + k · keepalive_period
         self._next_keepalive_t = 0.0  # both next times as floats, kept with their counts
@@ -143,7 +149,7 @@ class OutputClock:
         self._last_pair_t = None
         self._start_us = start_us
         self._diag_n = 1
-        self._next_diag_t = grid_s(start_us + self._diag_us)
+        self._next_diag_t = self._diag_due(1)
         self._set_idle(start_us)
         return self.advance(t0)
 
@@ -164,9 +170,11 @@ class OutputClock:
                 if diag_due > t_s:
                     self._set_bounds(diag_due)
                     return out
-                out.append(Due(_DIAG, diag_due, inputs_stale=self._last_pair_t is None))
-                self._diag_n += 1
-                self._next_diag_t = grid_s(self._start_us + self._diag_n * self._diag_us)
+                n = self._diag_n
+                out.append(Due(_DIAG, diag_due, RateStatus.INITIALISING, self._last_pair_t is None,
+                               (n - 1) % DIAG_PAGES))
+                self._diag_n = n + 1
+                self._next_diag_t = self._diag_due(n + 1)
 
     def next_due_s(self) -> float:
         """Time of the next periodic frame (keep-alive or RTRATE_DIAG page); -inf before start."""
@@ -182,9 +190,22 @@ class OutputClock:
         anchor, k, period = self._idle_us, self._idle_k, self._keepalive_us
         return self._idle_status, [grid_s(anchor + (k + j) * period) for j in range(count)]
 
+    def idle_diag(self, count: int) -> list[tuple[float, int]] | None:
+        """Due times and pages of the next ``count`` RTRATE_DIAG pages if no frame comes; None
+        while pairs are fresh (as :meth:`idle_keepalives`)."""
+        if not self._started or self._last_pair_t is not None:
+            return None
+        n = self._diag_n
+        return [(self._diag_due(n + j), (n + j - 1) % DIAG_PAGES) for j in range(count)]
+
+    @property
+    def next_keepalive_s(self) -> float:
+        """Due time of the next keep-alive (while pairs flow: when they would go stale)."""
+        return self._keepalive_due()
+
     @property
     def next_diag_s(self) -> float:
-        """Due time of the next RTRATE_DIAG pages."""
+        """Due time of the next RTRATE_DIAG page."""
         return self._next_diag_t
 
     def tick(self, t_s: float) -> Sequence[Due]:
@@ -225,6 +246,10 @@ class OutputClock:
         self._jump_bound = bound if bound - last_t <= self._jump_s else last_t
         self._t_limit = min(self._next_diag_t, self._jump_bound)
         self.quiet_until = min(due, self._jump_bound)
+
+    def _diag_due(self, n: int) -> float:
+        """The n-th RTRATE_DIAG page's due time: each page exactly diag_period after its last."""
+        return grid_s(self._start_us + n * self._diag_us // DIAG_PAGES)
 
     def _set_idle(self, anchor_us: int) -> None:
         """Idle keep-alives from ``anchor_us`` on: t_idle + k · keepalive_period, k = 0, 1, …"""

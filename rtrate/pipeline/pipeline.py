@@ -1,7 +1,7 @@
 """The pure estimation pipeline shared by replay and the live daemon.
 
     CanFrame → FrameDecoder → value → Pairer → measurement → Estimator → estimate
-             → BrakeRateEncoder → CanFrame (BRAKE_RATE), plus RTRATE_DIAG every diag period
+             → BrakeRateEncoder → CanFrame (BRAKE_RATE), plus RTRATE_DIAG, a page every diag period/5
 
 No I/O and no clock: time comes from the frames' timestamps (and from ``advance(t)``,
 which the daemon calls with the receive clock between frames), so the same frames give
@@ -144,6 +144,7 @@ class Pipeline:
                                 ("RATE_DpDt", "RATE_Pressure", "RATE_Temperature"))
         self._last_status = RateStatus.INITIALISING
         self._sticky_bits = 0
+        self._diag_cycle: DiagSnapshot | None = None  # what the running DIAG cycle reports
         inputs = {q: self.decoder.decoder(q) for q in self.decoder.quantities}
         # arbitration id → input, for 29-bit and for 11-bit identifiers
         self._ext_inputs: dict[int, Quantity] = {}
@@ -288,6 +289,26 @@ class Pipeline:
         head, tail = self._rate_id, (self._rate_ext, self._channel, False, False, False)
         return [_new_tuple(CanFrame, (t, head, data) + tail) for t, data in zip(times, payloads)]
 
+    def planned_diag(self, count: int) -> list[CanFrame]:
+        """The next ``count`` RTRATE_DIAG pages :meth:`advance` will emit if no frame comes
+        first, as it will emit them; [] while pairs are fresh. Nothing changes (the daemon
+        hands them to the kernel to send, as :meth:`planned_keepalives`)."""
+        plan = self.clock.idle_diag(count)
+        if not plan:
+            return []
+        # the running cycle's snapshot to its end; idle, the next ones differ only in that
+        # the first reports the sticky bits
+        snapshot = self._diag_cycle
+        with_sticky, without = self._diag_snapshot(True, True), self._diag_snapshot(True, False)
+        pages: list[tuple[int, DiagSnapshot]] = []
+        for _, page in plan:
+            if page == 0 or snapshot is None:
+                snapshot, with_sticky = with_sticky, without
+            pages.append((page, snapshot))
+        payloads = self.diag_encoder.peek(pages)
+        head, tail = self._diag_id, (self._diag_ext, self._channel, False, False, False)
+        return [_new_tuple(CanFrame, (t, head, data) + tail) for (t, _), data in zip(plan, payloads)]
+
     def idle_frames(self, t_s: float) -> Iterator[list[CanFrame]]:
         """What the live daemon sends through a silence that a frame stamped ``t_s`` ends.
 
@@ -349,13 +370,13 @@ class Pipeline:
     def _render(self, due: Sequence[Due]) -> list[CanFrame]:
         """The frames of what the clock says is due, in order; a RESET forgets the inputs."""
         out: list[CanFrame] = []
-        for kind, t_s, status, inputs_stale in due:
+        for kind, t_s, status, inputs_stale, page in due:
             if kind is _RESET:
                 self._reset_inputs()
             elif kind is _KEEPALIVE:
                 out.append(self._marker_frame(t_s, status))
             else:
-                out.extend(self._diag_frames(t_s, inputs_stale))
+                out.append(self._diag_frame(t_s, inputs_stale, page))
         return out
 
     # -- state ------------------------------------------------------------------------
@@ -408,6 +429,16 @@ class Pipeline:
     def rate_frame_extended(self) -> bool:
         """Whether the BRAKE_RATE output has a 29-bit identifier."""
         return self._rate_ext
+
+    @property
+    def diag_frame_id(self) -> int:
+        """The RTRATE_DIAG arbitration id."""
+        return self._diag_id
+
+    @property
+    def diag_frame_extended(self) -> bool:
+        """Whether the RTRATE_DIAG id is a 29-bit one."""
+        return self._diag_ext
 
     @property
     def channel(self) -> str:
@@ -504,17 +535,30 @@ class Pipeline:
         return _new_tuple(CanFrame, (t_s, self._rate_id, data, self._rate_ext, self._channel,
                                      False, False, False))
 
-    def _diag_frames(self, t_s: float, inputs_stale: bool) -> list[CanFrame]:
-        """The RTRATE_DIAG pages at ``t_s``; ``inputs_stale``: no pair since start or reset."""
+    def _diag_frame(self, t_s: float, inputs_stale: bool, page: int) -> CanFrame:
+        """RTRATE_DIAG page ``page`` at ``t_s``; ``inputs_stale``: no pair since start or reset.
+
+        A cycle's five pages report one snapshot, taken at its page 0 (which reports and
+        clears the sticky health bits), as when they went out at one instant."""
+        snapshot = self._diag_cycle
+        if page == 0 or snapshot is None:
+            snapshot = self._diag_cycle = self._diag_snapshot(inputs_stale, True)
+            self._sticky_bits = 0
+        return _new_tuple(CanFrame, (t_s, self._diag_id, self.diag_encoder.encode_page(page, snapshot),
+                                     self._diag_ext, self._channel, False, False, False))
+
+    def _diag_snapshot(self, inputs_stale: bool, sticky: bool) -> DiagSnapshot:
+        """What RTRATE_DIAG reports now (``sticky``: with the sticky health bits)."""
         estimate = self.last_estimate
         counters = self._counters  # plus what the decoder counts
         decoder = self.decoder
         rejected = decoder.rejected_frames
-        bits = self._sticky_bits | (estimate.health_bits if estimate else 0)
+        bits = estimate.health_bits if estimate else 0
+        if sticky:
+            bits |= self._sticky_bits
         if inputs_stale:
             bits |= HEALTH_INPUTS_STALE
-        self._sticky_bits = 0
-        snapshot = DiagSnapshot(
+        return DiagSnapshot(
             estimator_kind=self._estimator_code,
             health_bits=bits,
             reynolds=estimate.reynolds if estimate else 0.0,
@@ -532,9 +576,6 @@ class Pipeline:
             rx_shed=counters.rx_shed,
             tx_late=counters.tx_late,
         )
-        head, tail = (t_s, self._diag_id), (self._diag_ext, self._channel, False, False, False)
-        return [_new_tuple(CanFrame, head + (payload,) + tail)
-                for payload in self.diag_encoder.encode(snapshot)]
 
 
 def _fmt(value: float | None, decimals: int) -> str:

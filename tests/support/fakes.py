@@ -142,34 +142,61 @@ class ScriptedBus(can.BusABC):
 
 
 class FakeKernel:
-    """The kernel's CAN_BCM sender (rtrate.daemon.bcm.Cyclic) on a :class:`Medium`: frame j of
-    a job (payload j modulo the job's frames) goes out at its start + j·(period + ``lag_s``)
-    on the fake clock, and lands in ``medium.sent`` at that time once the job is stopped or
-    :meth:`flush` is called. It does not steer (the real sender holds its period on vcan)."""
+    """The kernel's CAN_BCM senders (rtrate.daemon.bcm.Cyclic) on a :class:`Medium`: each one
+    the factory makes runs one job at a time, whose frame j (payload j modulo the job's
+    frames) goes out at its start + j·(period + ``lag_s``) on the fake clock, and lands in
+    ``medium.sent`` at that time once the job is stopped or :meth:`flush` is called. They do
+    not steer (the real sender holds its period on vcan)."""
 
     def __init__(self, medium: Medium, lag_s: float = 0.0) -> None:
         self.medium = medium
         self.lag_s = lag_s
-        self.opens = 0
-        self.steers = 0  # steer() calls while a job ran
-        self.jobs: list[tuple[float, int, list[bytes]]] = []  # (start, can id, payloads)
+        self.opens = 0  # senders made
+        self.senders: list[FakeSender] = []
+        self.jobs: list[tuple[float, int, list[bytes]]] = []  # (start, can id, payloads), all senders
         self.fail_start: BaseException | None = None
-        self._job: tuple[float, int, bool, list[bytes], float] | None = None
-        self._recorded = 0  # frames of the running job already in medium.sent
 
-    def factory(self, channel: str, monotonic: Any) -> FakeKernel:
+    def factory(self, channel: str, monotonic: Any) -> FakeSender:
         """The service's ``cyclic_factory``."""
         del channel, monotonic
         self.opens += 1
-        return self
+        sender = FakeSender(self)
+        self.senders.append(sender)
+        return sender
+
+    @property
+    def steers(self) -> int:
+        """steer() calls while a job ran, over all senders."""
+        return sum(sender.steers for sender in self.senders)
+
+    @property
+    def running(self) -> bool:
+        """A job runs on some sender."""
+        return any(sender.running for sender in self.senders)
+
+    def flush(self) -> None:
+        """Record every running job's frames sent by now."""
+        for sender in self.senders:
+            sender.flush()
+
+
+class FakeSender:
+    """One sender of a :class:`FakeKernel`."""
+
+    def __init__(self, kernel: FakeKernel) -> None:
+        self.kernel = kernel
+        self.steers = 0
+        self._job: tuple[float, int, bool, list[bytes], float] | None = None
+        self._recorded = 0  # frames of the running job already in medium.sent
 
     def start(self, can_id: int, extended: bool, payloads: Any, period_s: float) -> None:
-        if self.fail_start is not None:
-            raise self.fail_start
+        kernel = self.kernel
+        if kernel.fail_start is not None:
+            raise kernel.fail_start
         self.stop()
-        self._job = (self.medium.clock.t, can_id, extended, list(payloads), period_s)
+        self._job = (kernel.medium.clock.t, can_id, extended, list(payloads), period_s)
         self._recorded = 0
-        self.jobs.append((self.medium.clock.t, can_id, list(payloads)))
+        kernel.jobs.append((kernel.medium.clock.t, can_id, list(payloads)))
         self.flush()  # the first frame goes out at once
 
     def steer(self) -> None:
@@ -195,15 +222,16 @@ class FakeKernel:
         """Record the running job's frames sent by now; how many it has sent."""
         if self._job is None:
             return 0
+        medium = self.kernel.medium
         start, can_id, extended, payloads, period = self._job
-        now = self.medium.clock.t
-        step = period + self.lag_s
+        now = medium.clock.t
+        step = period + self.kernel.lag_s
         sent = int((now - start + 1e-12) // step) + 1
         for j in range(self._recorded, sent):
-            t = self.medium.clock.base + start + j * step
+            t = medium.clock.base + start + j * step
             msg = can.Message(timestamp=t, arbitration_id=can_id, is_extended_id=extended,
                               data=payloads[j % len(payloads)])
-            bisect.insort(self.medium.sent, (t, msg), key=lambda entry: entry[0])
+            bisect.insort(medium.sent, (t, msg), key=lambda entry: entry[0])
         self._recorded = sent
         return sent
 

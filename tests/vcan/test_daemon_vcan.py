@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import socket
 import subprocess
 import threading
 import time
@@ -25,11 +26,12 @@ from rtrate.daemon.runtime import Cause
 from rtrate.daemon.service import Service
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame
-from tests.support.fakes import PD_ID, PI_ID, RATE_ID, write_config
+from tests.support.fakes import DIAG_ID, PD_ID, PI_ID, RATE_ID, write_config
 from tests.synth import stream
 
 pytestmark = pytest.mark.vcan
 
+SO_RCVBUFFORCE = 33  # asm-generic/socket.h (Python's socket module does not name it)
 WAIT_S = 10.0  # generous: emulated VMs are slow; only bounds a failure
 
 
@@ -258,9 +260,10 @@ def test_a_batch_read_gives_what_reads_one_by_one_give(make_bus: Any) -> None:
 def test_a_kernel_job_cycles_its_frames_holds_its_period_and_stop_counts_what_went_out(
         vcan_channel: str, make_bus: Any) -> None:
     """rtrate.daemon.bcm.CyclicSender on the real CAN_BCM: the first frame at once, then
-    the sequence over and over, one per period; steered as the loop steers it (every 20 ms
-    here), frame j keeps to the first's time + j periods; a stop counts exactly what went
-    out, also right after the start."""
+    the sequence over and over, one per period; steered as the loop steers it (at its
+    wake-ups, here every 20 ms; the sender re-times the job every STEER_PERIOD_S of them),
+    frame j keeps to the first's time + j periods; a stop counts exactly what went out, also
+    right after the start."""
     from rtrate.daemon.bcm import CyclicSender
 
     rx = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
@@ -278,7 +281,8 @@ def test_a_kernel_job_cycles_its_frames_holds_its_period_and_stop_counts_what_we
         while (msg := rx.recv(0.0)) is not None:
             seen.append(msg)
         assert [bytes(m.data) for m in seen] == [payloads[j % 5] for j in range(len(seen))]
-        assert (sent, ambiguous) == (len(seen), False) and 70 <= len(seen) <= 102, sent
+        # (1 s and the last sleep's overrun: about 101 to 104)
+        assert (sent, ambiguous) == (len(seen), False) and 70 <= len(seen) <= 105, sent
         first = seen[0].timestamp
         errors = [m.timestamp - (first + j * 0.010) for j, m in enumerate(seen)]
         # its timer stretches each period by its latency (0.4-0.6 ms under emulation):
@@ -305,8 +309,6 @@ def test_a_kernel_job_counts_the_frames_its_full_echo_queue_dropped(
     """A loop that does not read the sender's echo socket for a while (stalled): its queue
     overflows, and the frames the kernel dropped from it (SO_RXQ_OVFL) still count as
     sent, so a stop never reports fewer than went out."""
-    import socket
-
     from rtrate.daemon.bcm import CyclicSender
 
     rx = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
@@ -326,14 +328,36 @@ def test_a_kernel_job_counts_the_frames_its_full_echo_queue_dropped(
         sender.close()
 
 
+def _divergence(heard: list[Any], produced: list[Any], service: Service) -> str:
+    """Where the frames heard on the bus and those the pipeline produced as sent part."""
+    i = next((k for k, (m, f) in enumerate(zip(heard, produced)) if bytes(m.data) != f.data),
+             min(len(heard), len(produced)))
+    rows = [f"heard {len(heard)}, produced as sent {len(produced)}, first difference at {i}"]
+    for k in range(max(0, i - 3), min(max(len(heard), len(produced)), i + 5)):
+        h = f"{heard[k].timestamp:.6f} {bytes(heard[k].data).hex()}" if k < len(heard) else "-"
+        p = f"{produced[k].timestamp_s:.6f} {produced[k].data.hex()}" if k < len(produced) else "-"
+        rows.append(f"  {k}: heard {h} | produced {p}")
+    stats = service.stats
+    rows.append(f"kernel keep-alives {stats.kernel_keepalives}, pages {stats.kernel_pages}, "
+                f"ambiguous {stats.kernel_ambiguous}; {service.status_line()}")
+    return "\n".join(rows)
+
+
 def test_idle_keepalives_from_the_kernel_are_the_pipelines_with_counters_in_step(
         tmp_path: Path, vcan_channel: str, make_bus: Any) -> None:
     """The daemon idle, then a burst of sensor frames, then idle again: on the bus every
-    BRAKE_RATE frame the pipeline produced, once, in order, whoever sent it, and idle most
-    of them from the kernel."""
+    BRAKE_RATE frame and RTRATE_DIAG page the pipeline produced, once, in order, whoever
+    sent it, and idle most of them from the kernel."""
     recorder = Recorder()
     service = _service(tmp_path, vcan_channel, recorder, kernel=True)
-    ebs = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
+    ebs = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True},
+                                {"can_id": DIAG_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
+    # room for the whole run's frames, read only at its end (the default queue holds about
+    # 250; root may go beyond rmem_max)
+    try:
+        ebs.socket.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 1 << 22)
+    except OSError:
+        ebs.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     tx = make_bus()
     frames = stream(0.1, lambda t: 150.0 + 400.0 * t, lambda t: 1.0)
     with Running(service):
@@ -343,12 +367,22 @@ def test_idle_keepalives_from_the_kernel_are_the_pipelines_with_counters_in_step
             time.sleep(0.0005)
         wait_until(lambda: len(recorder.received) >= len(frames), "all sensor frames")
         time.sleep(0.6)
-    seen = []
+    heard = []
     while (msg := ebs.recv(0.2)) is not None:
-        seen.append(msg)
+        heard.append(msg)
+    seen = [m for m in heard if m.arbitration_id == RATE_ID]
     produced = [f for f, sent, _ in recorder.outputs if f.arbitration_id == RATE_ID and sent]
-    assert [bytes(m.data) for m in seen] == [f.data for f in produced]
+    assert [bytes(m.data) for m in seen] == [f.data for f in produced], _divergence(
+        seen, produced, service)
     assert service.stats.kernel_keepalives > 60, service.status_line()
+    pages = [m for m in heard if m.arbitration_id == DIAG_ID]
+    produced_pages = [f for f, sent, _ in recorder.outputs if f.arbitration_id == DIAG_ID and sent]
+    assert [bytes(m.data) for m in pages] == [f.data for f in produced_pages], _divergence(
+        pages, produced_pages, service)
+    assert service.stats.kernel_pages > 20, service.status_line()
+    assert all(((b.data[6] - a.data[6]) & 0x0F) == 1 for a, b in itertools.pairwise(pages))
+    page_gaps = sorted(b.timestamp - a.timestamp for a, b in itertools.pairwise(pages))
+    assert page_gaps[len(page_gaps) // 2] == pytest.approx(0.020, abs=0.002), page_gaps
     # never a repeated alive counter (a frame withheld as late leaves a gap, as it should)
     counters = [m.data[6] & 0x0F for m in seen]
     assert all((b - a) % 16 for a, b in itertools.pairwise(counters)), service.status_line()
