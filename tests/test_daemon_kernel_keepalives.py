@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from rtrate.daemon.runtime import Cause
+from rtrate.daemon.sdnotify import SdNotifier
 from rtrate.daemon.service import Service
 from rtrate.pipeline.pipeline import Pipeline
 from rtrate.values import CanFrame, RateStatus
@@ -127,11 +128,11 @@ def test_the_bus_carries_the_same_frames_whoever_sends_the_keepalives(tmp_path: 
     assert k_diag == pytest.approx(l_diag, abs=5e-6)
 
 
-def test_idle_the_loop_wakes_about_twice_a_second(tmp_path: Path) -> None:
+def test_idle_the_loop_wakes_about_once_a_second(tmp_path: Path) -> None:
     # (for the kernel window and the STATUS= line; one kernel job per message all along)
     service, medium, fake, _ = run(tmp_path, [], kernel=True, until=START + 2.0)
     loop, _, _, _ = run(tmp_path, [], kernel=False, until=START + 2.0)
-    assert service._steps / 2.0 <= 4.0 and [job[1] for job in fake.jobs] == [RATE_ID, DIAG_ID]
+    assert service._steps / 2.0 <= 2.5 and [job[1] for job in fake.jobs] == [RATE_ID, DIAG_ID]
     assert loop._steps / 2.0 >= 100.0  # a keep-alive every 10 ms
     pages = [(t, bytes(m.data)) for t, m in medium.sent if m.arbitration_id == DIAG_ID]
     # a page every 20 ms, the pages in turn, the alive counter stepping by one
@@ -149,6 +150,41 @@ def test_idle_the_loop_wakes_about_twice_a_second(tmp_path: Path) -> None:
     idle = [bytes(m.data) for _, m in medium.sent if m.arbitration_id == RATE_ID][:-1]
     assert all(((b[6] & 0x0F) - (a[6] & 0x0F)) % 16 == 1 for a, b in itertools.pairwise(idle))
     assert {pipeline.describe_rate_frame(data)[2] for data in idle} == {RateStatus.INITIALISING}
+
+
+def test_idle_with_a_watchdog_the_pings_and_status_go_with_the_wake_ups(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """WatchdogSec=2: a ping at least every second (half the interval), at the loop's
+    wake-ups, which come about once a second; a wait it asked for is no clock jump."""
+    config = make_config(tmp_path, "can9", interface="socketcan")
+    clock = FakeClock(base=START)
+    medium = Medium(clock)
+    fake = FakeKernel(medium)
+    pings: list[float] = []
+    statuses: list[float] = []
+
+    class Notifier(SdNotifier):
+        def watchdog_interval_s(self) -> float | None:
+            return 2.0
+
+        def watchdog(self) -> bool:
+            pings.append(clock.t)
+            return True
+
+        def status(self, text: str) -> bool:
+            statuses.append(clock.t)
+            return True
+
+    service = Service(config, clock=clock, bus_factory=medium.factory,
+                      cyclic_factory=fake.factory, notifier=Notifier({}))
+    service.start()
+    run_until(service, clock, START + 6.0)
+    service.stop()
+    assert len(pings) >= 6 and max(b - a for a, b in itertools.pairwise(pings)) <= 1.0 + 1e-6
+    # (the start's wake-ups: the two jobs' first frames and their first steer, then one a second)
+    assert len(statuses) >= 5 and service._steps <= clock.t + 5
+    assert [job[1] for job in fake.jobs] == [RATE_ID, DIAG_ID]  # never restarted
+    assert "receive clock moved" not in caplog.text
 
 
 @pytest.mark.parametrize("lag_s", [0.0004, 0.0015])
@@ -348,7 +384,7 @@ def test_a_stalled_loop_takes_over_what_the_kernel_sent_meanwhile_without_a_rest
     run_until(service, clock, START + 0.5)
     assert fake.running
     clock.t += 1.5  # the loop stalls beyond the jump limit; the kernel keeps sending
-    run_until(service, clock, START + 2.5)
+    run_until(service, clock, clock.time() + 1.0)  # (an idle wait lasts up to 1 s)
     service.stop()
     rate = [(t, bytes(m.data)) for t, m in medium.sent if m.arbitration_id == RATE_ID][:-1]
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(rate)]
@@ -368,10 +404,12 @@ def test_a_clock_step_under_a_kernel_job_restarts_the_output_clock_without_a_bur
     run_until(service, clock, START + 0.5)
     assert fake.running
     clock.base += 3600.0  # the receive clock steps an hour forward
-    run_until(service, clock, START + 3600.0 + 1.0)
+    run_until(service, clock, clock.time() + 1.0)  # (an idle wait lasts up to 1 s)
     service.stop()
     assert "receive clock moved" in caplog.text
     rate = [t for t, m in medium.sent if m.arbitration_id == RATE_ID]
-    # about a keep-alive per 10 ms of the second the run lasted, not an hour's worth
-    assert 95 <= len(rate) <= 105 and service.stats.tx_frames == len(medium.sent)
+    # about a keep-alive per 10 ms of the seconds the run lasted, not an hour's worth
+    lasted_s = clock.monotonic()
+    assert 95 * lasted_s <= len(rate) <= 105 * lasted_s and lasted_s < 3.0
+    assert service.stats.tx_frames == len(medium.sent)
     assert len(fake.jobs) == 2  # the first job stopped at the step, a new one after the restart

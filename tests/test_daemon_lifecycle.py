@@ -112,7 +112,7 @@ def test_sd_notify_ready_watchdog_status_reload_stopping(tmp_path: Path, systemd
     messages = script.messages + systemd.drain()
     assert messages[0].startswith("READY=1\nSTATUS=INITIALISING; bus ")
     watchdogs = messages.count("WATCHDOG=1")
-    assert 11 <= watchdogs <= 14  # every 0.2 s (a third of WatchdogSec) over 2.5 s
+    assert 8 <= watchdogs <= 10  # every 0.3 s (half of WatchdogSec) over 2.5 s
     reload_at = next(i for i, m in enumerate(messages) if m.startswith("RELOADING=1\nMONOTONIC_USEC="))
     assert messages[reload_at + 1].startswith("READY=1\nSTATUS=")
     statuses = [m for m in messages if m.startswith("STATUS=")]

@@ -72,9 +72,10 @@ class LoopTiming:
     # keep-alive at most every keepalive_period_s), watchdog ping or STATUS= update.
     max_wait_s: float = 0.05
     # While the kernel sends the idle keep-alives and RTRATE_DIAG pages (rtrate.daemon.bcm),
-    # the loop sleeps at most this long (and half of timing.timestamp_jump_s): it bounds the
-    # reaction to signals then, and how often the kernel's timers are steered.
-    kernel_window_s: float = 0.5
+    # the loop sleeps at most this long (and at most the watchdog's ping period): it bounds
+    # the reaction to signals then, and how often the kernel's timers are steered; the
+    # watchdog ping and the STATUS= line go out at these wake-ups.
+    kernel_window_s: float = 1.0
     status_period_s: float = 1.0
     backoff_initial_s: float = 0.1
     backoff_max_s: float = 2.0

@@ -28,9 +28,12 @@ emit after it (Pipeline.planned_keepalives, the pipeline's own frames): idle the
 only in the 4-bit alive counter, so the kernel cycles through the sixteen for as long as
 the silence lasts. A tick that emits an idle DIAG page does the same with the next eighty
 pages (Pipeline.planned_diag: five pages, each with each alive counter; one every 20 ms,
-rtrate.pipeline.clock). The loop then wakes only for its own deadlines, at most every
-``LoopTiming.kernel_window_s`` (about twice a second instead of a hundred times), and at
-each wake-up the senders hold the kernel's timers to their periods (CyclicSender.steer).
+rtrate.pipeline.clock). The loop then wakes only every ``LoopTiming.kernel_window_s`` (once
+a second instead of a hundred times; sooner for a watchdog that needs it), pings the
+watchdog and updates STATUS= when they fall due before its next wake-up, and the senders
+hold the kernel's timers to their periods (CyclicSender.steer). A tick that comes later
+than the wait asked for by more than ``timing.timestamp_jump_s`` is a clock step or a
+stalled loop (_jumped).
 The pipeline emits the kernel's frames as usual and _emit skips them (the job's sequence,
 then its ``owed``); a frame that arrives, a reload, a stop or a fault stops the jobs and
 settles what they sent (_settle), and the pipeline is brought to where the loop's own
@@ -178,7 +181,7 @@ class Service:
         self._next_status = 0.0
         self._logged_status: RateStatus | None = None
         interval = self.notifier.watchdog_interval_s()
-        self._watchdog_period = interval / 3.0 if interval else None
+        self._watchdog_period = interval / 2.0 if interval else None
         self._kernel_drops_seen = 0
         self._background_reload = background_reload
         self._switch_interval = sys.getswitchinterval()
@@ -194,6 +197,7 @@ class Service:
         )
         self._kernel_busy = False  # a job runs, or a stopped one owes frames
         self._first_steer = math.inf  # a wake-up soon after a job started, to learn its latency
+        self._asked_wait_s = 0.0  # how long the loop last asked to wait (s)
         self._started = False
         self._stopped = False
 
@@ -288,8 +292,9 @@ class Service:
 
     # -- receive path -------------------------------------------------------------------
     def _up_step(self, bus: LiveBus) -> None:
+        self._asked_wait_s = wait = self._wait_s()
         try:
-            frame = bus.recv(self._wait_s())
+            frame = bus.recv(wait)
         except BusFault as fault:
             self._on_fault(fault)
             return
@@ -311,25 +316,31 @@ class Service:
     def _wait_s(self) -> float:
         """How long the receive may block: until the next deadline, at most max_wait_s."""
         # the next periodic frame is emitted by a tick at its due time plus the hold-back;
-        # while the kernel sends a message's idle frames, not for them (at most
-        # kernel_window_s then), and once soon after a job started (its first steer)
+        # while the kernel sends a message's idle frames, not for them: at most the idle
+        # window then (the watchdog and STATUS= go with its wake-ups, _housekeeping), and
+        # once soon after a job started (its first steer)
         keepalives, pages = self._jobs
         clock = self.pipeline.clock
+        mono = self.clock.monotonic()
         if keepalives.cycle or pages.cycle:
             due = min(math.inf if keepalives.cycle else clock.next_keepalive_s,
                       math.inf if pages.cycle else clock.next_diag_s)
             due += self.hold_back_s - self.clock.time()
-            longest = self.timing.kernel_window_s
+            wait = min(self._idle_window_s(), due, self._first_steer - mono)
         else:
             due = self.pipeline.next_due_s() + self.hold_back_s - self.clock.time()
-            longest = self.timing.max_wait_s
-        # idle ticks come at least twice within the jump limit (else a silence is a jump)
-        longest = min(longest, 0.5 * self.config.timing.timestamp_jump_s)
-        mono = self.clock.monotonic()
-        if self._watchdog_period is not None:
-            due = min(due, self._next_watchdog - mono)
-        wait = min(longest, due, self._next_status - mono, self._first_steer - mono)
+            if self._watchdog_period is not None:
+                due = min(due, self._next_watchdog - mono)
+            wait = min(self.timing.max_wait_s, due, self._next_status - mono)
         return max(0.0, wait)
+
+    def _idle_window_s(self) -> float:
+        """The longest wait while kernel jobs send the idle frames: kernel_window_s, at most
+        the watchdog's ping period."""
+        window = self.timing.kernel_window_s
+        if self._watchdog_period is not None:
+            window = min(window, self._watchdog_period)
+        return window
 
     def _behind(self, bus: LiveBus, first: CanFrame) -> None:
         """Behind the bus: ``first`` and what is queued after it (up to MAX_BATCH frames,
@@ -426,16 +437,22 @@ class Service:
             if frame.is_error_frame and self._bus is bus:  # not after a bus-off closed it
                 self._on_error_frame(frame)
 
+    def _jumped(self, now: float, jump_s: float) -> bool:
+        """The receive clock moved from the last time handed to the pipeline by more than
+        ``jump_s`` beyond the wait the loop asked for: a clock step, or a stalled loop."""
+        gap = now - self._ref_t
+        return (gap - self._asked_wait_s if gap > 0.0 else -gap) > jump_s
+
     def _tick(self) -> None:
         now = self.clock.time() - self.hold_back_s
         jump_s = self.config.timing.timestamp_jump_s
         running = self._jobs[0].cycle or self._jobs[1].cycle
-        if running and abs(now - self._ref_t) > jump_s:
+        if running and self._jumped(now, jump_s):
             # a stalled loop or a clock step: the pipeline takes over what the kernel sent
             # meanwhile, not more (a step forward would be a burst of back-dated frames)
             self._end_job(None)
         ref = self._ref_t
-        if abs(now - ref) > jump_s:
+        if self._jumped(now, jump_s):
             self._throttle.log("clock-jump", self.clock.monotonic(), logging.WARNING,
                                "receive clock moved %+.3f s between ticks (clock step or stalled "
                                "loop); inputs treated as stale, output clock restarted", now - ref)
@@ -457,7 +474,8 @@ class Service:
             self._try_reopen()
             if self._bus is not None:
                 return
-        self.clock.sleep(max(0.0, min(self._reopen_at - mono, self._wait_s())))
+        self._asked_wait_s = wait = max(0.0, min(self._reopen_at - mono, self._wait_s()))
+        self.clock.sleep(wait)
         self._tick()  # the pipeline's clock keeps running; its outputs count as dropped
 
     def _pipeline_call(self, call: Callable[[Pipeline], list[CanFrame]]) -> list[CanFrame]:
@@ -958,7 +976,10 @@ class Service:
     # -- systemd ------------------------------------------------------------------------
     def _housekeeping(self) -> None:
         mono = self.clock.monotonic()
-        if self._watchdog_period is not None and mono >= self._next_watchdog:
+        # while the kernel sends the idle frames, what falls due before the next wake-up
+        # (at most an idle window away) is done now
+        soon = mono + self._idle_window_s() if self._jobs[0].cycle or self._jobs[1].cycle else mono
+        if self._watchdog_period is not None and soon >= self._next_watchdog:
             if self._steps > self._steps_at_ping:  # only while the loop makes progress
                 self.notifier.watchdog()
                 self._steps_at_ping = self._steps
@@ -966,7 +987,7 @@ class Service:
         status = self.pipeline.last_status
         if status is not self._logged_status:
             self._log_status_change(status, mono)
-        if mono >= self._next_status:
+        if soon >= self._next_status:
             self.notifier.status(self.status_line())
             self._next_status = mono + self.timing.status_period_s
 
