@@ -53,9 +53,10 @@ the receive clock (``time.time()``: CLOCK_REALTIME, as SocketCAN's SO_TIMESTAMPN
 virtual bus). A frame stamped before the tick was already queued, and the hold-back covers
 the stamp-to-queue delay, so an idle tick never emits a keep-alive or DIAG that a later
 frame would have changed: the frames and their timestamps are the ones replay computes
-for the same received frames. A receive-clock jump beyond ``timing.timestamp_jump_s``
-between ticks (clock step, stalled process) lets the inputs go stale and restarts the
-output clock instead of emitting a burst of back-dated frames.
+for the same received frames. A receive clock that moved between ticks by more than
+``timing.timestamp_jump_s`` beyond the wait the loop asked for, or back by more (clock
+step, stalled process), lets the inputs go stale and restarts the output clock instead of
+emitting a burst of back-dated frames.
 """
 
 from __future__ import annotations
