@@ -261,7 +261,7 @@ def test_a_kernel_job_cycles_its_frames_holds_its_period_and_stop_counts_what_we
         vcan_channel: str, make_bus: Any) -> None:
     """rtrate.daemon.bcm.CyclicSender on the real CAN_BCM: the first frame at once, then
     the sequence over and over, one per period; steered as the loop steers it (at its
-    wake-ups, here every 20 ms; the sender re-times the job every STEER_PERIOD_S of them),
+    wake-ups, here every 20 ms; the sender re-times the job every STEER_PERIOD_S at most),
     frame j keeps to the first's time + j periods; a stop counts exactly what went out, also
     right after the start."""
     from rtrate.daemon.bcm import CyclicSender
