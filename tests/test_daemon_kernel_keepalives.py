@@ -83,9 +83,8 @@ def _links_up(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def bus_traffic(medium: Medium, before: float) -> dict[int, list[bytes]]:
-    """The payloads of each message on the bus before ``before``, in order (the loop may
-    sleep through the end of a run up to one job's window later with the kernel sending;
-    a keep-alive the kernel sends goes out before the RTRATE_DIAG pages of the same tick)."""
+    """The payloads of each message on the bus before ``before``, in order (each message
+    keeps its order; two kernel jobs interleave the two messages their own way)."""
     out: dict[int, list[bytes]] = {RATE_ID: [], DIAG_ID: []}
     for t, m in medium.sent:
         if t < before:
@@ -283,7 +282,7 @@ def test_stop_reload_and_bus_faults_end_the_kernel_job(tmp_path: Path) -> None:
     assert fake.running
     service.reload()  # a new pipeline: the old one's keep-alives stop
     assert not fake.running
-    run_until(service, clock, clock.time() + 0.15)  # (an idle wait lasts up to 0.5 s)
+    run_until(service, clock, clock.time() + 0.15)  # (an idle wait lasts up to 1 s)
     assert fake.running
     service.stop()
     assert not fake.running
@@ -295,12 +294,17 @@ def test_stop_reload_and_bus_faults_end_the_kernel_job(tmp_path: Path) -> None:
     assert sum(1 for a, b in itertools.pairwise(counters) if (b - a) % 16 != 1) <= 1
 
 
-def test_planned_keepalives_are_what_advance_emits_and_change_nothing(tmp_path: Path) -> None:
-    config = make_config(tmp_path)
-    pipeline = Pipeline(config)
+def _going_stale(tmp_path: Path) -> Pipeline:
+    """A pipeline 20 ms into pairs, whose inputs go stale if nothing else comes."""
+    pipeline = Pipeline(make_config(tmp_path))
     pipeline.start(START)
     for frame in stream(0.02, fill, lambda t: 1.0):
         pipeline.process(frame)
+    return pipeline
+
+
+def test_planned_keepalives_are_what_advance_emits_and_change_nothing(tmp_path: Path) -> None:
+    pipeline = _going_stale(tmp_path)
     assert pipeline.planned_keepalives(5) == []  # pairs are fresh: nothing is planned
     pipeline.advance(T0 + 0.04)  # stale now: INVALID_INPUT keep-alives every period
     plan = pipeline.planned_keepalives(25)
@@ -309,15 +313,10 @@ def test_planned_keepalives_are_what_advance_emits_and_change_nothing(tmp_path: 
     assert plan == again == out
     assert {pipeline.describe_rate_frame(f.data)[2] for f in out} == {RateStatus.INVALID_INPUT}
     assert [t.timestamp_s for t in out] == sorted({t.timestamp_s for t in out})
-    assert Cause.TICK  # (the Cause the service gives them)
 
 
 def test_planned_diag_pages_are_what_advance_emits_and_change_nothing(tmp_path: Path) -> None:
-    config = make_config(tmp_path)
-    pipeline = Pipeline(config)
-    pipeline.start(START)
-    for frame in stream(0.02, fill, lambda t: 1.0):
-        pipeline.process(frame)
+    pipeline = _going_stale(tmp_path)
     assert pipeline.planned_diag(5) == []  # pairs are fresh: nothing is planned
     pipeline.advance(T0 + 0.04)  # stale now
     pipeline.note_tx_dropped()  # a sticky health bit: on the next page 0 only
@@ -364,16 +363,18 @@ def test_a_pipeline_failure_or_a_handover_out_of_step_stops_the_kernel_job(
         raise RuntimeError("estimator bug")
 
     monkeypatch.setattr(failing, "advance", broken)
-    run_until(service, clock, clock.time() + 0.6)  # (an idle wait lasts up to 0.5 s)
+    run_until(service, clock, clock.time() + 1.1)  # (an idle wait lasts up to 1 s)
     assert service.pipeline is not failing and service.stats.pipeline_errors == 1
     assert "pipeline failed" in caplog.text
-    # the new pipeline's keep-alives go to the kernel again; a frame it did not plan ends it
+    # the new pipeline's keep-alives go to the kernel again; a frame it did not plan ends
+    # their job (the DIAG pages' job runs on)
     run_until(service, clock, clock.time() + 0.15)
     keepalives, pages = service._jobs
     assert fake.running and keepalives.cycle and pages.cycle
     wrong = service.pipeline.planned_keepalives(1)[0]._replace(data=bytes(8))
     service._emit([wrong], Cause.TICK)
-    assert not fake.running and not keepalives.cycle and not pages.cycle
+    assert not keepalives.cycle and pages.cycle
+    assert [sender.running for sender in fake.senders[-2:]] == [False, True]
     assert "handover out of step" in caplog.text
     assert medium.sent_frames(RATE_ID)[-1].data == bytes(8)  # sent by the loop instead
 

@@ -582,7 +582,7 @@ class Service:
 
         Nothing changes on the bus but who sends: the job's frames are the pipeline's own,
         skipped by _emit as the pipeline emits them. With both jobs running the loop wakes
-        only for its own deadlines (_wait_s). A job starts before the tick's other frames
+        once per idle window (_wait_s). A job starts before the tick's other frames
         are sent, so its frames keep their period whatever they cost. Only one of the
         message's frames may be due by ``now`` (a loop that fell further behind sends them
         itself).
@@ -733,14 +733,17 @@ class Service:
         if job.lenient:
             return True
         log.error("kernel %s handover out of step: the pipeline emitted %s at %.6f, the "
-                  "kernel has %s; the kernel's jobs are stopped", job.what, frame.data.hex(),
+                  "kernel has %s; the kernel's job is stopped", job.what, frame.data.hex(),
                   frame.timestamp_s, expected.hex())
-        self._abandon_job()
+        self._abandon_job(job)
         return False
 
-    def _abandon_job(self) -> None:
-        """Stop the kernel's jobs without settling what they sent (their pipeline is gone)."""
+    def _abandon_job(self, only: KernelJob | None = None) -> None:
+        """Stop the kernel's jobs (or ``only`` that one) without settling what they sent
+        (their pipeline is gone, or out of step with it)."""
         for job in self._jobs:
+            if only is not None and job is not only:
+                continue
             job.owed.clear()
             running, cyclic = bool(job.cycle), job.sender
             job.forget()
@@ -749,7 +752,7 @@ class Service:
                     cyclic.stop()
                 except OSError as err:
                     self._kernel_failed(err)
-        self._kernel_busy = False
+        self._kernel_busy = any(job.cycle or job.owed for job in self._jobs)
 
     def _open_cyclic(self) -> None:
         if not self.settings.kernel_keepalives or self._jobs[0].sender is not None:
