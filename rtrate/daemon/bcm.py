@@ -116,10 +116,9 @@ class CyclicSender:
     e = s_j − (s_0 + j·T) (T the period), the latency λ the mean interval since the last
     steer minus the interval set, and the interval set next  ival = T − λ − e/n, with n
     twice the frames since the last steer or until the next one at the soonest (at least
-    STEER_FRAMES), kept within [T/2, T]: a
-    drift of λ is taken out, and about half the error by the next steer (the latency under
-    emulation varies by tenths of a millisecond from steer to steer: a harder correction
-    overshoots).
+    STEER_FRAMES), kept within [T/2, T]: a drift of λ is taken out, and about half the error
+    by the next steer (the latency under emulation varies by tenths of a millisecond from
+    steer to steer: a harder correction overshoots).
     """
 
     def __init__(self, channel: str, monotonic: Callable[[], float] = time.monotonic,

@@ -323,7 +323,7 @@ class Service:
         keepalives, pages = self._jobs
         clock = self.pipeline.clock
         mono = self.clock.monotonic()
-        if keepalives.cycle or pages.cycle:
+        if self._kernel_running():
             due = min(math.inf if keepalives.cycle else clock.next_keepalive_s,
                       math.inf if pages.cycle else clock.next_diag_s)
             due += self.hold_back_s - self.clock.time()
@@ -334,6 +334,10 @@ class Service:
                 due = min(due, self._next_watchdog - mono)
             wait = min(self.timing.max_wait_s, due, self._next_status - mono)
         return max(0.0, wait)
+
+    def _kernel_running(self) -> bool:
+        """A kernel job sends idle frames now."""
+        return any(job.cycle for job in self._jobs)
 
     def _idle_window_s(self) -> float:
         """The longest wait while kernel jobs send the idle frames: kernel_window_s, at most
@@ -447,7 +451,7 @@ class Service:
     def _tick(self) -> None:
         now = self.clock.time() - self.hold_back_s
         jump_s = self.config.timing.timestamp_jump_s
-        running = self._jobs[0].cycle or self._jobs[1].cycle
+        running = self._kernel_running()
         if running and self._jumped(now, jump_s):
             # a stalled loop or a clock step: the pipeline takes over what the kernel sent
             # meanwhile, not more (a step forward would be a burst of back-dated frames)
@@ -597,16 +601,16 @@ class Service:
             probe = job.plan(pipeline, skip + 2)[skip:]  # (cheap, to rule out a tick)
             if len(probe) < 2 or not probe[0].timestamp_s <= now < probe[1].timestamp_s:
                 continue
+            first = probe[0]
+            period_s = probe[1].timestamp_s - first.timestamp_s
             cycle = [frame.data for frame in job.plan(pipeline, skip + job.length)[skip:]]
             try:
-                job.sender.start(probe[0].arbitration_id, probe[0].is_extended_id, cycle,
-                                 probe[1].timestamp_s - probe[0].timestamp_s)
+                job.sender.start(first.arbitration_id, first.is_extended_id, cycle, period_s)
                 self._first_steer = self.clock.monotonic() + FIRST_STEER_S
             except OSError as err:
                 self._kernel_failed(err)
                 return
-            job.frame_id, job.extended = probe[0].arbitration_id, probe[0].is_extended_id
-            job.period_s = probe[1].timestamp_s - probe[0].timestamp_s
+            job.frame_id, job.extended, job.period_s = first.arbitration_id, first.is_extended_id, period_s
             job.cycle = cycle  # _emit skips the first one in this tick: the kernel sent it
             job.emitted = 0
             self._kernel_busy = True
@@ -982,7 +986,7 @@ class Service:
         mono = self.clock.monotonic()
         # while the kernel sends the idle frames, what falls due before the next wake-up
         # (at most an idle window away) is done now
-        soon = mono + self._idle_window_s() if self._jobs[0].cycle or self._jobs[1].cycle else mono
+        soon = mono + self._idle_window_s() if self._kernel_running() else mono
         if self._watchdog_period is not None and soon >= self._next_watchdog:
             if self._steps > self._steps_at_ping:  # only while the loop makes progress
                 self.notifier.watchdog()

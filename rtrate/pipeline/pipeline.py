@@ -431,16 +431,6 @@ class Pipeline:
         return self._rate_ext
 
     @property
-    def diag_frame_id(self) -> int:
-        """The RTRATE_DIAG arbitration id."""
-        return self._diag_id
-
-    @property
-    def diag_frame_extended(self) -> bool:
-        """Whether the RTRATE_DIAG id is a 29-bit one."""
-        return self._diag_ext
-
-    @property
     def channel(self) -> str:
         """The channel the output frames name (can.channel)."""
         return self._channel
