@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from rtrate.estimators.kalman.core import _REUSE_MAX_DU_PA, MAX_SUBSTEP_S, ContainerEKF
@@ -165,14 +165,17 @@ def test_lean_step_equals_filterpy_extended_kalman_filter() -> None:
 @settings(max_examples=300, deadline=None)
 @given(mode=st.sampled_from(["ntu", "ambient"]), ua_q=st.integers(-120_000, 120_000),
        du_q=st.integers(-160, 160), transient=st.floats(-5.0, 5.0))
+@example(mode="ntu", ua_q=322, du_q=-13, transient=-5.0)  # the increment of p_i nearly cancels
 def test_a_step_from_the_last_estimates_linearisation_is_the_fresh_step(
     mode: str, ua_q: int, du_q: int, transient: float
 ) -> None:
     """predict() given the model at (x, u_a), as the estimator passes it, against predict()
     linearising at (x, u_m) itself: for |u_m − u_a| ≤ _REUSE_MAX_DU_PA x⁻ − x within 1 % (f
     shifted to u_m to first order; the worst case is u crossing zero, where the inflow
-    temperature switches) and P⁻ within 1 % of σ_i σ_j (A and b at u_a); beyond, the step
-    linearises again and is bit for bit the fresh one.
+    temperature switches) or within 1e-4 σ_i where the increment nearly cancels (u_a = 80.5,
+    u_m = 78.9 Pa, a cooling transient: dp_i −0.031 Pa, off by 0.002 Pa against σ 267 Pa),
+    and P⁻ within 1 % of σ_i σ_j (A and b at u_a); beyond, the step linearises again and is
+    bit for bit the fresh one.
 
     u in steps of 0.25 Pa (p_d is quantised; a flow of 1e-300 kg/s overflows the tube's NTU)."""
     ua, du = 0.25 * ua_q, 0.25 * du_q
@@ -186,8 +189,8 @@ def test_a_step_from_the_last_estimates_linearisation_is_the_fresh_step(
         assert reused.x == fresh.x and reused.P == fresh.P
         return
     d_fresh, d_reused = fresh.x_array() - x0, reused.x_array() - x0
-    np.testing.assert_allclose(d_reused, d_fresh, rtol=0.01, atol=1e-9 * float(np.abs(x0).max()))
     sd = np.sqrt(np.diag(fresh.p_array()))
+    assert np.all(np.abs(d_reused - d_fresh) <= 0.01 * np.abs(d_fresh) + 1e-4 * sd)
     assert np.all(np.abs(reused.p_array() - fresh.p_array()) <= 0.01 * np.outer(sd, sd))
 
 
