@@ -59,6 +59,28 @@ def test_diag_pages_spread_over_the_period_say_whether_the_inputs_are_stale() ->
     assert clock.idle_diag(3) == [(0.22, 0), (0.24, 1), (0.26, 2)]
 
 
+def test_runs_may_span_diag_pages_1_to_4_not_page_0() -> None:
+    """span_limit: the next page 0 (pages 1-4 report their cycle's snapshot), never beyond the
+    jump bound; diag_due_until lists the pages due without moving the schedule."""
+    clock = OutputClock(TIMING)
+    clock.start(0.0)
+    assert clock.span_limit == clock.t_limit == 0.02  # the first page is a page 0
+    for k in range(1, 22):
+        clock.tick(k * 0.001)
+        clock.note_pair(k * 0.001)
+    assert (clock.t_limit, clock.span_limit) == (0.04, 0.12)
+    assert clock.diag_due_until(0.1) == [0.04, 0.06, 0.08, 0.1]
+    assert clock.diag_due_until(0.039) == []
+    assert clock.next_diag_s == 0.04
+    late = OutputClock(TimingConfig(max_skew_s=0.002, stale_timeout_s=0.005,
+                                    keepalive_period_s=0.01, diag_period_s=10.0,
+                                    temperature_stale_s=0.5, timestamp_jump_s=1.0))
+    late.start(0.0)
+    late.advance(2.0)  # page 0 due at 2 s
+    late.tick(2.0005)
+    assert late.span_limit == late.t_limit == 2.0005 + 0.5  # the jump bound comes first
+
+
 def test_a_time_jump_restarts_and_resets_only_while_pairs_flow() -> None:
     clock = OutputClock(TIMING)
     clock.start(0.0)

@@ -197,8 +197,9 @@ def test_whole_recording_in_large_batches() -> None:
     pipeline.process = counted  # type: ignore[method-assign]
     for a in range(0, len(FRAMES), 1500):
         pipeline.process_many(FRAMES[a:a + 1500])
-    # the frames that end a run (a DIAG page due every 20 ms, the start) and the short runs
-    assert one_by_one < 0.08 * len(FRAMES)
+    # the frames that end a run (a DIAG page 0 due every 100 ms, pages 1-4 ticked within
+    # runs; the start) and the short runs: 34 of 4,000
+    assert one_by_one < 0.02 * len(FRAMES)
 
 
 @pytest.mark.parametrize("config", [KALMAN, LAG_COMPENSATED], ids=["kalman", "lag-compensated"])

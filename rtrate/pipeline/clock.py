@@ -136,6 +136,26 @@ class OutputClock:
         return self._t_limit
 
     @property
+    def span_limit(self) -> float:
+        """No steady run spans this: the next RTRATE_DIAG page 0, or the jump bound (as in
+        :attr:`t_limit`). The pages 1 to 4 before it report the snapshot their cycle's page 0
+        took, so a run may tick them in passing (rtrate.pipeline.runs)."""
+        n = self._diag_n
+        page0_n = n + (-(n - 1)) % DIAG_PAGES
+        due = self._next_diag_t if page0_n == n else self._diag_due(page0_n)
+        return min(due, self._jump_bound)
+
+    def diag_due_until(self, t_s: float) -> list[float]:
+        """Due times of the RTRATE_DIAG pages due up to ``t_s``, in order (nothing changes)."""
+        out: list[float] = []
+        n, due = self._diag_n, self._next_diag_t
+        while due <= t_s:
+            out.append(due)
+            n += 1
+            due = self._diag_due(n)
+        return out
+
+    @property
     def stale_quiet_s(self) -> float:
         """After a pair at t, frames before t + this (and before :attr:`t_limit`) are quiet."""
         return self._stale_quiet_s

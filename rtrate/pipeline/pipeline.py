@@ -440,13 +440,26 @@ class Pipeline:
         """PI samples below this are implausible (estimator.isothermal.min_p_i_pa)."""
         return self._min_p_i_pa
 
+    @property
+    def diag_cycle_open(self) -> bool:
+        """Whether an RTRATE_DIAG cycle has its snapshot (taken at its page 0), which its
+        pages 1 to 4 report whatever happens after it."""
+        return self._diag_cycle is not None
+
+    def tick_in_run(self, t_before_s: float, t_s: float) -> list[CanFrame]:
+        """What :meth:`process` ticks out at a frame stamped ``t_s`` after one stamped
+        ``t_before_s`` within a steady run (rtrate.pipeline.runs): the RTRATE_DIAG pages
+        due up to ``t_s``, which the run's conditions make pages 1 to 4 only."""
+        self.clock.last_t = t_before_s
+        return self._render(self._tick(t_s))
+
     def note_steady_outputs(self, last_pair: MeasurementValues, last_frame: CanFrame,
                             last_status: RateStatus, valid: int, degraded: int) -> None:
         """rtrate.pipeline.runs published ``valid`` + ``degraded`` BRAKE_RATE frames, the last
-        ``last_frame`` for ``last_pair``: the state :meth:`publish` leaves after them."""
+        ``last_frame`` for ``last_pair``: the state :meth:`publish` leaves after them, but for
+        the clock's (the run notes its pairs where its page ticks need them)."""
         self._pair_values = last_pair
         self._estimate_values = self._update_values(*last_pair)
-        self._note_pair(last_pair[0])
         self._last_status = last_status
         self._status_counts[RateStatus.VALID] += valid
         self._status_counts[RateStatus.DEGRADED] += degraded

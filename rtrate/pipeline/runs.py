@@ -2,7 +2,7 @@
 
 Most of a recording is *steady*: PI and PD frames in time order, each CRC-valid with the next
 alive counter and a value in range, every PD frame paired, and no keep-alive, RTRATE_DIAG
-page or restart due before the next frame. There :meth:`Pipeline.process` does the same
+page 0 or restart due before the next frame. There :meth:`Pipeline.process` does the same
 steps for every frame (decode; hold the PI sample; pair the PD sample, estimate, encode),
 and :class:`SteadyRuns` does them with numpy for a whole stretch of a batch at once. Every
 other frame goes to ``process`` on its own, so the frames out, byte for byte, and the
@@ -16,11 +16,22 @@ A frame k belongs to a steady run starting at s <= k when all of these hold:
            its input in the batch + 1 (mod 16); t_k finite, t_k >= t_(k−1); PD: |t_k − t_j| <=
            max_skew for the latest PI frame j before it; t_k < t_p + stale_quiet for the latest
            PD frame p before it (what OutputClock.note_pair makes quiet)
-    run    t_s >= clock.last_t; t_k < clock.t_limit (the next DIAG, or the bound beyond
-           which a frame could be a jump); frames up to the run's first PD frame t_k <
-           clock.quiet_until; the run's first PI and first PD frames carry the counter their
-           decoders expect; no PD frame comes before the run's first PI frame (so each PD
-           frame pairs with a PI frame of its run, the pair _Batch computed)
+    run    t_s >= clock.last_t; frames up to the run's first PD frame t_k < clock.t_limit
+           (the next DIAG page, or the bound beyond which a frame could be a jump) and t_k <
+           clock.quiet_until; the later ones t_k < clock.span_limit (the next page 0, or that
+           bound), once a DIAG cycle has its snapshot; the run's first PI and first PD frames
+           carry the counter their decoders expect; no PD frame comes before the run's first
+           PI frame (so each PD frame pairs with a PI frame of its run, the pair _Batch
+           computed)
+
+Pages 1 to 4 of RTRATE_DIAG report the snapshot their cycle's page 0 took, so they need
+nothing of what happened since: a run ticks them in passing, where ``process`` would (the
+first frame at or after each due time; Pipeline.tick_in_run), with the clock noting the
+last pair before each tick as the pairs' own publication does. The batch conditions keep a
+keep-alive from falling due there (a pair within stale_quiet before every frame), and the
+run's first pair comes before its first tick, so the keep-alive a tick checks is always the
+pairs' one. Pages 0 (every diag period: 100 ms) still end runs: their snapshot counts what
+the frames before them did.
 
 The batch conditions look at neighbours that may lie before s, in which case the run
 conditions judge the same thing from the pipeline's state; both must hold, so a frame is
@@ -204,21 +215,28 @@ class SteadyRuns:
         """The end of the steady run from ``s`` (module docstring), at most ``e``.
 
         A PD frame before the run's first PI frame ends it (so that every PD frame of a run
-        pairs with a PI frame of it, as _Batch computed): it goes frame by frame.
+        pairs with a PI frame of it, as _Batch computed): it goes frame by frame. Once the
+        run's first pair is noted (before the next RTRATE_DIAG page) the run may go on to the
+        clock's span_limit, ticking pages 1 to 4 in passing.
         """
         pipeline = self._pipeline
         clock = pipeline.clock
         t = batch.t
         if e <= s or t[s] < clock.last_t:
             return s
-        e = s + int(np.searchsorted(t[s:e], clock.t_limit, "left"))
+        near = s + int(np.searchsorted(t[s:e], clock.t_limit, "left"))  # before the next page
         first_pd, first_pi = int(batch.next_pd[s]), int(batch.next_pi[s])
         if first_pd < first_pi:
-            return min(first_pd, e)
-        upto = min(first_pd + 1, e)  # the frames judged on the clock's quiet_until
+            return min(first_pd, near)
+        upto = min(first_pd + 1, near)  # the frames judged on the clock's quiet_until
         quiet = s + int(np.searchsorted(t[s:upto], clock.quiet_until, "left"))
         if quiet < upto:
             e = quiet
+        elif first_pd < near and pipeline.diag_cycle_open:
+            after = first_pd + 1
+            e = after + int(np.searchsorted(t[after:e], clock.span_limit, "left"))
+        else:
+            e = near
         if first_pi < e and batch.byte6[first_pi] != self.p_i.decoder.expected_counter:
             e = first_pi
         if first_pd < e and batch.byte6[first_pd] != self.p_d.decoder.expected_counter:
@@ -236,9 +254,12 @@ class SteadyRuns:
         pipeline = self._pipeline
         t, value, byte6 = batch.t, batch.value, batch.byte6
         pd_a, pd_b = np.searchsorted(batch.pd_at, (s, e)).tolist()
+        # where process ticks the pages due in the run out: the first frame at or after each
+        dues = pipeline.clock.diag_due_until(float(t[e - 1]))
+        ticks = list(dict.fromkeys((s + np.searchsorted(t[s:e], dues, "left")).tolist())) if dues else []
         encoded = batch.encoded
         if encoded is None and pd_b > pd_a:
-            published = self._publish_each(batch, pd_a, pd_b, out, measured)
+            published = self._publish_each(batch, pd_a, pd_b, ticks, out, measured)
             if published < pd_b:  # stopped early: the run ends with that PD frame
                 pd_b, e = published, int(batch.pd_at[published - 1]) + 1
         pi_a, pi_b = np.searchsorted(batch.pi_at, (s, e)).tolist()
@@ -254,9 +275,9 @@ class SteadyRuns:
                 batch.t_pd[pd_a:pd_b].tolist(), repeat(pipeline.rate_frame_id),
                 encoded.stamp(pd_a, pd_b), repeat(pipeline.rate_frame_extended),
                 repeat(pipeline.channel), _FALSE, _FALSE, _FALSE)))
-            out += produced
-            if measured is not None:
-                measured += zip(batch.p_i[pd_a:pd_b].tolist(), batch.p_d[pd_a:pd_b].tolist())
+            pairs = (list(zip(batch.p_i[pd_a:pd_b].tolist(), batch.p_d[pd_a:pd_b].tolist()))
+                     if measured is not None else None)
+            self._merge(batch, pd_a, pd_b, produced, pairs, ticks, out, measured)
             status = encoded.status[pd_a:pd_b]
             degraded = int(np.count_nonzero(status))
             k = pd_b - 1
@@ -267,24 +288,65 @@ class SteadyRuns:
         pipeline.clock.last_t = float(t[e - 1])
         return e
 
-    def _publish_each(self, batch: _Batch, pd_a: int, pd_b: int, out: list[CanFrame],
+    def _tick(self, batch: _Batch, k: int, out: list[CanFrame],
+              measured: list[tuple[float, float] | None] | None) -> None:
+        """The pages process ticks out at frame k of a run, appended to ``out``."""
+        pages = self._pipeline.tick_in_run(float(batch.t[k - 1]), float(batch.t[k]))
+        out += pages
+        if measured is not None:
+            measured += [None] * len(pages)
+
+    def _merge(self, batch: _Batch, pd_a: int, pd_b: int, produced: list[CanFrame],
+               pairs: list[tuple[float, float]] | None, ticks: list[int], out: list[CanFrame],
+               measured: list[tuple[float, float] | None] | None) -> None:
+        """The run's BRAKE_RATE frames (``produced``, of its PD frames pd_a to pd_b − 1, and
+        their ``pairs``) into ``out`` with the pages ticked at the frames ``ticks`` in their
+        places, the clock noting the last pair before each tick and at the end as the pairs'
+        own publication would have."""
+        note_pair = self._pipeline.clock.note_pair
+        t_pd = batch.t_pd
+        done = pd_a  # the PD frames (of the batch's) whose outputs are in out
+        for k, j in zip(ticks, np.searchsorted(batch.pd_at, ticks).tolist()):
+            out += produced[done - pd_a:j - pd_a]
+            if measured is not None and pairs is not None:
+                measured += pairs[done - pd_a:j - pd_a]
+            note_pair(float(t_pd[j - 1]))  # the run's first pair comes before its first tick
+            self._tick(batch, k, out, measured)
+            done = j
+        out += produced[done - pd_a:]
+        if measured is not None and pairs is not None:
+            measured += pairs[done - pd_a:]
+        if done < pd_b:
+            note_pair(float(t_pd[pd_b - 1]))
+
+    def _publish_each(self, batch: _Batch, pd_a: int, pd_b: int, ticks: list[int],
+                      out: list[CanFrame],
                       measured: list[tuple[float, float] | None] | None) -> int:
         """The run's PD frames pd_a to pd_b − 1 (of the batch's), each pair published as
         ``process`` publishes it (an estimator without a numpy form: Kalman, lag
-        compensation); returns the PD frame after the last one published, earlier than
-        pd_b when a pair was not noted fresh (see _steady)."""
+        compensation), and the pages ticked at the frames ``ticks`` in their places; returns
+        the PD frame after the last one published, earlier than pd_b when a pair was not
+        noted fresh (see _steady): the pages of later ticks are then not sent."""
         pipeline = self._pipeline
         publish, clock, measured_of = pipeline.publish, pipeline.clock, pipeline.measured_of
         pairs = zip(batch.t_pd[pd_a:pd_b].tolist(), batch.p_i[pd_a:pd_b].tolist(),
                     batch.p_d[pd_a:pd_b].tolist(), repeat(None),
                     batch.p_i_t[pd_a:pd_b].tolist())
-        for k, pair in enumerate(pairs, pd_a + 1):
+        pending = iter(ticks)
+        tick = next(pending, batch.n)
+        for k, (at, pair) in enumerate(zip(batch.pd_at[pd_a:pd_b].tolist(), pairs), pd_a + 1):
+            while tick <= at:  # a page due at a PD frame goes before its estimate
+                self._tick(batch, tick, out, measured)
+                tick = next(pending, batch.n)
             frame = publish(pair)
             out.append(frame)
             if measured is not None:
                 measured.append(measured_of(frame))
             if clock.last_pair_t != pair[0]:
                 return k
+        while tick < batch.n:  # ticks after the run's last PD frame (all before its end)
+            self._tick(batch, tick, out, measured)
+            tick = next(pending, batch.n)
         return pd_b
 
 
