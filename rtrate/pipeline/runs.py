@@ -288,8 +288,8 @@ class SteadyRuns:
         pipeline.clock.last_t = float(t[e - 1])
         return e
 
-    def _tick(self, batch: _Batch, k: int, out: list[CanFrame],
-              measured: list[tuple[float, float] | None] | None) -> None:
+    def _tick_pages(self, batch: _Batch, k: int, out: list[CanFrame],
+                    measured: list[tuple[float, float] | None] | None) -> None:
         """The pages process ticks out at frame k of a run, appended to ``out``."""
         pages = self._pipeline.tick_in_run(float(batch.t[k - 1]), float(batch.t[k]))
         out += pages
@@ -311,7 +311,7 @@ class SteadyRuns:
             if measured is not None and pairs is not None:
                 measured += pairs[done - pd_a:j - pd_a]
             note_pair(float(t_pd[j - 1]))  # the run's first pair comes before its first tick
-            self._tick(batch, k, out, measured)
+            self._tick_pages(batch, k, out, measured)
             done = j
         out += produced[done - pd_a:]
         if measured is not None and pairs is not None:
@@ -336,7 +336,7 @@ class SteadyRuns:
         tick = next(pending, batch.n)
         for k, (at, pair) in enumerate(zip(batch.pd_at[pd_a:pd_b].tolist(), pairs), pd_a + 1):
             while tick <= at:  # a page due at a PD frame goes before its estimate
-                self._tick(batch, tick, out, measured)
+                self._tick_pages(batch, tick, out, measured)
                 tick = next(pending, batch.n)
             frame = publish(pair)
             out.append(frame)
@@ -345,7 +345,7 @@ class SteadyRuns:
             if clock.last_pair_t != pair[0]:
                 return k
         while tick < batch.n:  # ticks after the run's last PD frame (all before its end)
-            self._tick(batch, tick, out, measured)
+            self._tick_pages(batch, tick, out, measured)
             tick = next(pending, batch.n)
         return pd_b
 
