@@ -60,7 +60,10 @@ ECHO_WAIT_S = 0.002
 # a frame is taken as possibly sent from this long before its earliest time (the stamp of
 # the frame before it is taken a little after the timer's handler ran)
 DUE_MARGIN_S = 0.0005
-STEER_PERIOD_S = 0.2  # how often a running job is re-timed, at most (at the loop's wake-ups)
+# how often a running job is re-timed, at most (at the loop's wake-ups; idle the loop wakes
+# once a second, so this bounds only a loop woken more often): the phase error a change
+# of the timer's latency builds up between two steers grows with it
+STEER_PERIOD_S = 0.1
 FIRST_STEER_S = 0.05  # the first time, this soon after the start: its latency is learnt then
 STEER_FRAMES = 10  # a phase error is taken out over two steers' worth of frames, at least this
 STEER_STEP_S = 2e-6  # a smaller change of the interval is not worth a TX_SETUP
