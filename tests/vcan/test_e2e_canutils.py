@@ -487,7 +487,13 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     matched = _match(live, replay.frames)
     assert matched is not None, _first_difference(live, replay.frames, log)
     matched_live, withheld, tail = matched
-    assert len(withheld) == int(stopped["late"]), (len(withheld), stopped)
+    # (on a failure: when the unmatched frames lie, what the bus carried after replay's
+    # last frame, and the daemon's log: under a CPU hog beside the VM this failed once)
+    assert len(withheld) == int(stopped["late"]), (
+        f"{len(withheld)} VALID/DEGRADED frames of replay not on the bus, {stopped['late']} "
+        f"counted late; unmatched at {[round(f.t - live[0].t, 4) for f in withheld[:8]]} .. "
+        f"{[round(f.t - live[0].t, 4) for f in withheld[-3:]]} s after the first frame on "
+        f"the bus; {len(tail)} frames after replay's last; stop line {stopped}; log:\n{log}")
     sent = [f for f in replay.frames if f not in withheld]
     # The same, decoded with cantools: values and statuses, frame by frame (DIAG page 4,
     # the daemon's own real-time counters, is 0 in replay: checked against its stop line).
