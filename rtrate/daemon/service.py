@@ -745,9 +745,7 @@ class Service:
     def _abandon_job(self, only: KernelJob | None = None) -> None:
         """Stop the kernel's jobs (or ``only`` that one) without settling what they sent
         (their pipeline is gone, or out of step with it)."""
-        for job in self._jobs:
-            if only is not None and job is not only:
-                continue
+        for job in self._jobs if only is None else (only,):
             job.owed.clear()
             running, cyclic = bool(job.cycle), job.sender
             job.forget()

@@ -306,9 +306,10 @@ class SteadyRuns:
         note_pair = self._pipeline.clock.note_pair
         t_pd = batch.t_pd
         done = pd_a  # the PD frames (of the batch's) whose outputs are in out
-        for k, j in zip(ticks, np.searchsorted(batch.pd_at, ticks).tolist()):
+        before = np.searchsorted(batch.pd_at, ticks).tolist() if ticks else []
+        for k, j in zip(ticks, before):
             out += produced[done - pd_a:j - pd_a]
-            if measured is not None and pairs is not None:
+            if measured is not None and pairs is not None:  # (pairs: None without measured)
                 measured += pairs[done - pd_a:j - pd_a]
             note_pair(float(t_pd[j - 1]))  # the run's first pair comes before its first tick
             self._tick_pages(batch, k, out, measured)
