@@ -216,10 +216,16 @@ def test_a_frame_queued_late_behind_a_kernel_keepalive_comes_after_it_as_with_th
     frames = traffic()
     until = frames[-1].timestamp_s + 0.5
     cut = until - 0.25
-    _, k_medium, _, k_tap = run(tmp_path, frames, kernel=True, until=until, delay_s=0.003)
-    _, l_medium, _, l_tap = run(tmp_path, frames, kernel=False, until=until, delay_s=0.003)
+    kernel, k_medium, _, k_tap = run(tmp_path, frames, kernel=True, until=until, delay_s=0.003)
+    loop, l_medium, _, l_tap = run(tmp_path, frames, kernel=False, until=until, delay_s=0.003)
     assert produced(k_tap, cut) == produced(l_tap, cut)
     assert bus_traffic(k_medium, cut) == bus_traffic(l_medium, cut)
+    # both count the frames that came after a periodic frame due after their stamps (replay
+    # puts them before it): here one at about each RTRATE_DIAG page due while the pairs flow
+    # (0.35 s of them, a page every 20 ms), the tick at its due time plus the hold-back
+    # coming before the frame stamped up to 1 ms before it
+    assert kernel.stats.overtaken == loop.stats.overtaken, (kernel.stats, loop.stats)
+    assert 10 <= kernel.stats.overtaken <= 0.35 / 0.020 + 3, kernel.stats
 
 
 def test_without_the_kernel_sender_the_loop_sends_the_keepalives(tmp_path: Path,

@@ -67,6 +67,7 @@ def test_live_output_over_a_virtual_bus_equals_the_pipeline_over_the_same_frames
         (f.timestamp_s, f.arbitration_id, f.data) for f in frames]
     live = tap.frames(Cause.START, Cause.FRAME, Cause.TICK)
     assert live == reference(config, tap.received)
+    assert service.stats.overtaken == 0
     assert service.stats.error_frames == 1 and service.pipeline.counters.bus_errors == 1
     statuses = rate_statuses(service.pipeline, live)
     assert statuses[0] == RateStatus.INITIALISING
@@ -93,6 +94,7 @@ def test_idle_ticks_send_the_keepalives_replay_computes_and_never_before_due_plu
     hold = config.timing.max_skew_s
     assert service.hold_back_s == hold
     assert live == reference(config, frames, advance_to=clock.time() - hold)
+    assert service.stats.overtaken == 0
     timeout = 1e-6  # the wait ends exactly at the due time plus the hold-back
     for frame, sent, cause, produced_at in tap.outputs:
         assert sent
@@ -141,8 +143,12 @@ def test_a_frame_stamped_before_a_due_keepalive_but_queued_late_is_not_overtaken
     expected = reference(config, frames + late, advance_to=clock.time() - hold)
     if hold_back_s is None:
         assert live == expected  # the rule: ticks stay max_skew behind the receive clock
+        assert service.stats.overtaken == 0
     else:
         assert live != expected  # without the hold-back the keep-alive overtakes the pair
+        # ... and the daemon says so: both frames of the pair came after it
+        assert service.stats.overtaken == 2
+        assert "overtaken 2;" in service.status_line()
 
 
 def test_shutdown_sends_not_available_last(tmp_path: Path) -> None:
@@ -317,6 +323,7 @@ def test_behind_the_bus_the_queued_frames_go_through_process_many_with_replays_o
     assert [x for x in got if x[0].arbitration_id == RATE_ID][:len(want)] == want
     assert sum(m is not None for _, m in expected) > 400
     assert service.stats.tx_late > 0  # the stalls' estimates were too old to send
+    assert service.stats.overtaken == 0  # a stalled loop reads what is queued before it ticks
 
 
 def test_keepalives_keep_their_period_idle_and_under_a_flood_of_error_frames(

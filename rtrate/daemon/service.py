@@ -53,7 +53,11 @@ the receive clock (``time.time()``: CLOCK_REALTIME, as SocketCAN's SO_TIMESTAMPN
 virtual bus). A frame stamped before the tick was already queued, and the hold-back covers
 the stamp-to-queue delay, so an idle tick never emits a keep-alive or DIAG that a later
 frame would have changed: the frames and their timestamps are the ones replay computes
-for the same received frames. A receive clock that moved between ticks by more than
+for the same received frames. That holds while the kernel queues each frame within the
+hold-back of its stamp; a frame it queues later than a periodic frame due after its stamp
+went out (a CPU stalled between the two, as under a host's load beside an emulated guest)
+is counted as ``overtaken`` (STATUS=, the log): from there live output may differ from
+replay's. A receive clock that moved between ticks by more than
 ``timing.timestamp_jump_s`` beyond the wait the loop asked for, or back by more (clock
 step, stalled process), lets the inputs go stale and restarts the output clock instead of
 emitting a burst of back-dated frames.
@@ -176,6 +180,9 @@ class Service:
         self._down_since: float | None = None
         self._rx_errors_in_row = 0
         self._ref_t = 0.0  # the latest receive-clock time handed to the pipeline
+        # the latest due time of a periodic frame a tick emitted (or the kernel sent): a frame
+        # stamped before it comes after that frame here, before it in replay (_overtaken)
+        self._ticked_to = -math.inf
         self._steps = 0
         self._steps_at_ping = 0
         self._next_watchdog = 0.0
@@ -420,6 +427,8 @@ class Service:
         if self._tap is not None:
             self._tap.on_received(frame)
         self._ref_t = frame.timestamp_s
+        if frame.timestamp_s < self._ticked_to:
+            self._overtaken(1, frame.timestamp_s)
         self._emit(self._pipeline_call(lambda p: p.process(frame)), Cause.FRAME)
         if frame.is_error_frame:
             self._on_error_frame(frame)
@@ -434,6 +443,9 @@ class Service:
             for frame in frames:
                 tap.on_received(frame)
         self._ref_t = frames[-1].timestamp_s
+        ticked_to = self._ticked_to
+        if frames[0].timestamp_s < ticked_to:
+            self._overtaken(sum(1 for f in frames if f.timestamp_s < ticked_to), frames[0].timestamp_s)
         measured: list[Measured | None] = []
         out = self._pipeline_call(lambda p: p.process_many(frames, measured))
         self._emit(out, Cause.FRAME, measured if len(measured) == len(out) else None)
@@ -441,6 +453,22 @@ class Service:
         for frame in frames:
             if frame.is_error_frame and self._bus is bus:  # not after a bus-off closed it
                 self._on_error_frame(frame)
+
+    def _overtaken(self, count: int, stamp_s: float) -> None:
+        """``count`` frames, the first stamped ``stamp_s``, reached the loop after a tick had
+        emitted a periodic frame due later (at ``_ticked_to``): the kernel queued them more
+        than the hold-back after their stamps. Replay, which has only the stamps, emits that
+        frame after them, so from here live output may differ from replay's (a keep-alive the
+        pair would have made unnecessary, a DIAG page with a count lower by them). Counted
+        and logged (throttled): the tick rule of the module docstring did not hold."""
+        self.stats.overtaken += count
+        self._throttle.log("overtaken", self.clock.monotonic(), logging.WARNING,
+                           "%d frame(s) stamped %.6f reached the loop %.1f ms after their stamp, "
+                           "after a periodic frame due %.1f ms later had gone out (more than the "
+                           "%.1f ms hold-back): live output may differ from replay's from here; "
+                           "%d such frames so far", count, stamp_s,
+                           (self.clock.time() - stamp_s) * 1e3, (self._ticked_to - stamp_s) * 1e3,
+                           self.hold_back_s * 1e3, self.stats.overtaken)
 
     def _jumped(self, now: float, jump_s: float) -> bool:
         """The receive clock moved from the last time handed to the pipeline by more than
@@ -464,6 +492,7 @@ class Service:
             stale_t = ref + self.config.timing.stale_timeout_s
             out = self._pipeline_call(lambda p: p.advance(stale_t) + p.start(now))
             self._ref_t = now
+            self._ticked_to = -math.inf  # (a step back: the frames due before it are void)
         else:
             if running:
                 self._first_steer = math.inf
@@ -505,6 +534,8 @@ class Service:
         pipeline's :meth:`~Pipeline.measured_of`, right for frames of one received frame)."""
         if not frames:
             return
+        if cause is Cause.TICK and frames[-1].timestamp_s > self._ticked_to:
+            self._ticked_to = frames[-1].timestamp_s  # (a tick's frames come in time order)
         pipeline = self.pipeline
         rate_id = pipeline.rate_frame_id
         now = self.clock.time()

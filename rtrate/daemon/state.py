@@ -27,6 +27,9 @@ class DaemonStats:
     kernel_drops: int = 0  # frames the kernel dropped from the full receive queue
     shed: int = 0  # sensor frames too old when read: skipped unprocessed (the loop was behind)
     tx_late: int = 0  # frames too old when due to be sent: not sent (see Service._emit)
+    # frames that reached the loop after a tick had emitted a periodic frame due later than
+    # their stamp (queued more than the hold-back late): live output may differ from replay's
+    overtaken: int = 0
     kernel_keepalives: int = 0  # keep-alives the kernel sent for the loop (CAN_BCM)
     kernel_pages: int = 0  # RTRATE_DIAG pages the kernel sent for the loop (CAN_BCM)
     kernel_ambiguous: int = 0  # kernel jobs stopped without knowing if their last frame went out
@@ -48,8 +51,9 @@ def status_line(stats: DaemonStats, counters: PipelineCounters, output_status: R
         f"{output_status.name}; bus {bus}; rx {stats.rx_frames} frames "
         f"({counters.accepted} sensor ok), rejected {counters.rejected} (beyond sensor range "
         f"{counters.beyond_sensor_range}), tx {stats.tx_frames}; behind: kernel drops "
-        f"{stats.kernel_drops}, shed {stats.shed}, late {stats.tx_late}; faults: "
-        f"error frames {stats.error_frames}, bus {stats.bus_faults}, rx {stats.rx_errors}, "
+        f"{stats.kernel_drops}, shed {stats.shed}, late {stats.tx_late}, overtaken "
+        f"{stats.overtaken}; faults: error frames {stats.error_frames}, bus {stats.bus_faults}, "
+        f"rx {stats.rx_errors}, "
         f"tx dropped {stats.tx_dropped}, reopens {stats.reopens}, "
         f"pipeline {stats.pipeline_errors}, reload failures {stats.reload_failures}"
     )

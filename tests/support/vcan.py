@@ -247,6 +247,7 @@ _STOP_LINE = re.compile(r"stopped \(.*?\): (?P<status>\w+); bus \S+ (?:up|DOWN);
 _FIGURES = {
     "rx": r"rx (\d+) frames", "ok": r"\((\d+) sensor ok\)", "tx": r"tx (\d+);",
     "kernel_drops": r"kernel drops (\d+)", "shed": r"shed (\d+)", "late": r"late (\d+)",
+    "overtaken": r"overtaken (\d+)",
     "err": r"error frames (\d+)", "bus": r"bus (\d+),", "rxerr": r", rx (\d+),",
     "dropped": r"tx dropped (\d+)", "reopens": r"reopens (\d+)",
 }

@@ -32,6 +32,13 @@ T is logged to 1 us, and the output clock starts on its microsecond grid (rtrate
 so the logged T is the start itself. ``_replay_outputs`` still retries with starts within
 +-0.5 us of the logged one should the first replay differ, and says so.
 
+The tick rule holds while the kernel queues each frame within the hold-back (max_skew, 2 ms)
+of its stamp. Beside a CPU-bound job on the host, a guest CPU can stall between the two:
+the daemon then counts the frame as overtaken (its stop line; its log has the first one's
+stamp). Where live and replay then differ, they are compared up to that stamp only and the
+run is played again, LIVE_ATTEMPTS runs at most: the test fails if live and replay differ
+anywhere else, or before the first such frame, or if no run kept the rule.
+
 The flood variant plays the same log while cangen floods unrelated ids (29-bit ids, an
 11-bit id equal to the low bits of PI's id, a 29-bit id one bit off PI's) at the frame rate
 of a saturated 1 Mbit/s bus scaled like the sensor pace (SLOWDOWN, below): the daemon's
@@ -375,19 +382,31 @@ def _first_difference(live: list[Frame], replay: list[Frame], log: str = "") -> 
         if _match_message(lives, replays) is not None:
             continue
         i = j = 0
+        skip: int | None = None  # the first replay frame taken as withheld
+        skip_i = 0
         while j < len(replays):
             if i < len(lives) and _same(lives[i], replays[j]):
                 i += 1
             elif not (can_id == RATE_ID and rate_status(replays[j].data) in (VALID, DEGRADED)):
                 break
+            elif skip is None:
+                skip, skip_i = j, i
             j += 1
         lo_i, lo_j = max(0, i - 4), max(0, j - 4)
+
+        def rows(side: str, frames: list[Frame]) -> list[str]:
+            return [f"  {side} {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in frames]
+
+        # (where live first parts from replay: a withheld frame, or the first of a shift)
+        first = [] if skip is None else (
+            [f"the first replay frame taken as withheld is {skip}, at live frame {skip_i}:"]
+            + rows("live  ", lives[max(0, skip_i - 4):skip_i + 4])
+            + rows("replay", replays[max(0, skip - 4):skip + 4]))
         return "\n".join(
             [(f"{can_id:08X}: live frame {i} of {len(lives)} does not follow replay frame {j} "
              f"of {len(replays)}:")]
-            + [f"  live   {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in lives[lo_i:i + 4]]
-            + [f"  replay {f.can_id:08X}#{f.data.hex()}  t={f.t:.6f}" for f in replays[lo_j:j + 4]]
-            + ([log] if log else []))
+            + rows("live  ", lives[lo_i:i + 4]) + rows("replay", replays[lo_j:j + 4])
+            + first + ([log] if log else []))
     return "no difference"
 
 
@@ -430,6 +449,34 @@ def _last_diag(frames: list[Frame], db: Any, page: int) -> dict[str, Any]:
     pages = [f for f in frames if f.can_id == DIAG_ID and diag_page(f.data) == page]
     assert pages, f"no DIAG page {page}"
     return db.decode_message(DIAG_ID, pages[-1].data, decode_choices=False)
+
+
+class _Overtaken(Exception):
+    """The daemon counted frames the kernel queued after a tick had sent a periodic frame
+    due after their stamps (rtrate.daemon.service, the tick rule): replay, which has only
+    the stamps, cannot reproduce what it sent from there."""
+
+
+# runs of the live == replay tests: one more each time the daemon says the kernel queued a
+# frame behind a tick (a CPU stalled between stamping and queueing: a loaded host)
+LIVE_ATTEMPTS = 3
+_OVERTAKEN_AT = re.compile(r"frame\(s\) stamped (\d+\.\d+) reached the loop")
+
+
+def _live_runs(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: bool) -> None:
+    """:func:`_live_run` until the tick rule held through a run, at most LIVE_ATTEMPTS times."""
+    reasons = []
+    for attempt in range(1, LIVE_ATTEMPTS + 1):
+        run_dir = tmp_path / f"run{attempt}"
+        run_dir.mkdir()
+        try:
+            _live_run(sensor_log, iface, run_dir, with_flood=with_flood)
+            return
+        except _Overtaken as err:
+            reasons.append(str(err))
+            print(f"\nrun {attempt}: {err}")
+    pytest.fail(f"in each of {LIVE_ATTEMPTS} runs the kernel queued frames behind a tick, so "
+                f"live could not be compared with replay whole: " + "; ".join(reasons))
 
 
 def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: bool) -> None:
@@ -485,6 +532,19 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     assert int(stopped["shed"]) == 0, f"the daemon fell behind and shed frames:\n{log}"
     replay = _replay_outputs(received, received_log, start_text, config, live, tmp_path)
     matched = _match(live, replay.frames)
+    overtaken = int(stopped["overtaken"])
+    if overtaken and (matched is None or len(matched[1]) != int(stopped["late"])):
+        # live parted from replay where the daemon said it might: up to the first frame it
+        # counted, the two are still the same (what the bus carried after it is the tail)
+        first = _OVERTAKEN_AT.search(log)
+        assert first is not None, log
+        before = [f for f in replay.frames if f.t < float(first.group(1))]
+        head = _match(live, before)
+        assert head is not None, _first_difference(live, before, log)
+        assert len(head[1]) == 0, f"{len(head[1])} VALID frames missing before {first.group(1)}"
+        raise _Overtaken(f"{overtaken} frames came after a tick that had sent a periodic "
+                         f"frame due after their stamps, the first stamped {first.group(1)}; "
+                         f"live equals replay's {len(before)} frames before it")
     assert matched is not None, _first_difference(live, replay.frames, log)
     matched_live, withheld, tail = matched
     # (on a failure: when the unmatched frames lie, what the bus carried after replay's
@@ -536,18 +596,19 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
           f"{replay.estimates} BRAKE_RATE estimates for {pd_frames} PD frames ({replay.unpaired} "
           f"unpaired); {len(withheld)} estimates withheld as late; statuses "
           f"{dict(sorted(statuses.items()))}; tail {len(tail)}; pace 1/{SLOWDOWN:g}; "
-          f"first sensor frame {received[0].t - replay.start_s:.3f} s after the start{bus_rate}")
+          f"first sensor frame {received[0].t - replay.start_s:.3f} s after the start{bus_rate}; "
+          f"{overtaken} frames overtaken by a tick")
 
 
 # -- the tests ----------------------------------------------------------------------------
 def test_canplayer_into_rtrate_run_equals_replay_of_the_received_frames(
         sensor_log: SensorLog, vcan_channel: str, tmp_path: Path) -> None:
-    _live_run(sensor_log, vcan_channel, tmp_path, with_flood=False)
+    _live_runs(sensor_log, vcan_channel, tmp_path, with_flood=False)
 
 
 def test_flood_of_unrelated_ids_is_kept_out_and_changes_nothing(
         sensor_log: SensorLog, vcan_channel: str, tmp_path: Path) -> None:
-    _live_run(sensor_log, vcan_channel, tmp_path, with_flood=True)
+    _live_runs(sensor_log, vcan_channel, tmp_path, with_flood=True)
 
 
 def test_link_down_and_up_during_a_run_is_survived(
