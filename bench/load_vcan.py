@@ -26,7 +26,7 @@ Printed per program, over the frames after the warm-up:
 * for rtrate also its idle CPU (``--idle-s`` with no traffic: keep-alives and DIAG only),
   beside the idle floor's (the same frames from the least Python: a wake-up every 10 ms, one
   keep-alive, five DIAG frames every tenth wake-up), and what its stop line counts as
-  behind: kernel receive-queue drops, shed frames, late frames.
+  behind: kernel receive-queue drops, shed frames, late frames, frames a tick overtook.
 
 Then the ratios and the goals of the live path: no more unanswered PD frames than the floor,
 CPU per sensor frame <= 1.5x the floor's, p99 latency <= 3x the floor's, idle CPU <= 3 %.
@@ -537,7 +537,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                           seconds, key=rate_pressure_key,
                           expected=expected_rate_pressure(args.estimator == "kalman"))
         figures = daemon.figures() or {}
-        result.behind = {key: int(figures.get(key, -1)) for key in ("kernel_drops", "shed", "late")}
+        result.behind = {key: int(figures.get(key, -1)) for key in ("kernel_drops", "shed", "late",
+                                                                   "overtaken")}
         results.append(result)
 
     print(f"\n{n_pd} PD frames and {n_other} other frames per play; measured from "
@@ -557,7 +558,7 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"  rtrate idle {gap_figures(idle_gaps)}; idle floor {gap_figures(floor_gaps)}\n"
           f"behind: "
           f"kernel drops {rt.behind['kernel_drops']}, shed {rt.behind['shed']}, "
-          f"late {rt.behind['late']}")
+          f"late {rt.behind['late']}; overtaken by a tick {rt.behind['overtaken']}")
     ratios = {
         "cpu_per_frame_ratio": rt.cpu_us_per_frame / floor_r.cpu_us_per_frame,
         "p99_ratio": rt.p(99) / floor_r.p(99),
