@@ -27,9 +27,10 @@ from rtrate.daemon.runtime import Cause
 from rtrate.daemon.service import Service
 from rtrate.daemon.signals import Control
 from rtrate.pipeline.pipeline import Pipeline
-from rtrate.values import CanFrame
+from rtrate.values import CanFrame, RateStatus
 from tests.support.badconfigs import CASES, BadConfig
 from tests.support.fakes import (
+    DIAG_ID,
     RATE_ID,
     FakeClock,
     Medium,
@@ -195,3 +196,49 @@ def test_sighup_with_each_bad_config_to_a_running_daemon_process(tmp_path: Path)
                 proc.wait()
     text = log_path.read_text()
     assert "Traceback" not in text and "<6>rtrate.daemon: stopped (SIGTERM)" in text
+
+
+def _alive_steps(medium: Medium, ident: int) -> list[int]:
+    """How the alive counter moved from frame to frame of ``ident`` on the bus (1: no jump)."""
+    counters = [m.data[6] & 0x0F for _, m in medium.sent if m.arbitration_id == ident]
+    return [(b - a) % 16 for a, b in pairwise(counters)]
+
+
+@pytest.mark.parametrize("change", [{}, {"container_volume_m3: 4.0e-5": "container_volume_m3: 4.1e-5"}],
+                         ids=["same-estimator", "new-device"])
+def test_a_reload_keeps_the_alive_counters_and_an_unchanged_estimator_going(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture, change: dict[str, str]) -> None:
+    # a Kalman filter with valid pairs flowing, then SIGHUP (the reload made on the fake
+    # clock at an instant): the EBS's E2E check must see no jump of either message's alive
+    # counter; a filter whose config did not change goes on warm, one whose device changed
+    # starts cold (INITIALISING through its warm-up)
+    caplog.set_level(logging.INFO, logger="rtrate")
+    channel = unique_channel()
+    kalman = {"kind: isothermal": "kind: kalman"}
+    path = write_config(tmp_path / "rtrate.yaml", channel, extra=kalman)
+    clock = FakeClock(base=T0 - 0.01)
+    medium = Medium(clock)
+    medium.deliver(stream(0.3, lambda t: 200.0 + 100.0 * t, lambda t: 1.0), delay_s=1e-4)
+    service = Service(load_config(path), load_config=lambda: load_config(path), clock=clock,
+                      bus_factory=medium.factory)
+    service.start()
+    run_until(service, clock, T0 + 0.1)
+    estimator = service.pipeline.estimator
+    write_config(path, channel, extra=kalman | change)
+    t_reload = clock.time()
+    assert service.reload()
+    run_until(service, clock, T0 + 0.2)
+    service.stop()
+    assert set(_alive_steps(medium, RATE_ID)) == set(_alive_steps(medium, DIAG_ID)) == {1}
+    kept = not change
+    assert (service.pipeline.estimator is estimator) is kept
+    assert ("estimator kept" if kept else "estimator started anew") in caplog.text
+    statuses = [m.data[4] & 0x0F for t, m in medium.sent if m.arbitration_id == RATE_ID
+                and t_reload <= t < T0 + 0.2]
+    initialising = statuses.count(int(RateStatus.INITIALISING))
+    # the new output clock's first keep-alive says INITIALISING either way; a cold filter's
+    # estimates do through its 10 ms warm-up
+    assert initialising == 1 if kept else initialising >= 8, statuses[:20]
+    # (DEGRADED: this synthetic drive never lets the filter converge)
+    estimates = statuses.count(int(RateStatus.VALID)) + statuses.count(int(RateStatus.DEGRADED))
+    assert estimates >= 80, statuses

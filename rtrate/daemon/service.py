@@ -522,7 +522,9 @@ class Service:
                 raise RtrateError(f"the pipeline failed {self.stats.pipeline_errors} times, "
                                   f"too often within a minute; last error: {err!r}") from err
             self._abandon_job()  # its keep-alives were the failed pipeline's
-            self.pipeline = Pipeline(self.config)
+            fresh = Pipeline(self.config)
+            fresh.carry_on(self.pipeline, estimator=False)  # (the alive counters go on)
+            self.pipeline = fresh
             now = self.clock.time()
             self._ref_t = now
             return self.pipeline.start(now)
@@ -997,6 +999,7 @@ class Service:
                 self._reopen_at = self._down_since + self._backoff.next_delay()
             else:
                 self._down_since = None
+        kept = pipeline.carry_on(self.pipeline)
         self.config, self.pipeline, self.settings = config, pipeline, settings
         if new_bus is not None:
             self._open_cyclic()
@@ -1006,8 +1009,9 @@ class Service:
         self._emit(self._pipeline_call(lambda p: p.start(now)), Cause.START)
         if self._on_config is not None:
             self._on_config(config)
-        log.info("configuration reloaded from %s (%s)", config.source or "<memory>",
-                 "bus reopened" if reopen else "bus unchanged")
+        log.info("configuration reloaded from %s (%s; %s)", config.source or "<memory>",
+                 "bus reopened" if reopen else "bus unchanged",
+                 "estimator kept" if kept else "estimator started anew")
         return True
 
     # -- systemd ------------------------------------------------------------------------

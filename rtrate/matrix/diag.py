@@ -107,6 +107,10 @@ class DiagEncoder:
         # per page, the last snapshot it was encoded from and its word
         self._last: list[tuple[DiagSnapshot, int] | None] = [None] * len(pages)
 
+    def continue_counter(self, previous: DiagEncoder) -> None:
+        """Give the next page the alive counter ``previous`` would have given it."""
+        self._e2e.next_counter = previous._e2e.next_counter
+
     def encode_page(self, page: int, snapshot: DiagSnapshot) -> bytes:
         """Page ``page``'s payload for ``snapshot`` (advances the alive counter).
 

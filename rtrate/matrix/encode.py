@@ -94,6 +94,10 @@ class BrakeRateEncoder:
         self._markers: dict[tuple[RateStatus, int], bytes] = {}  # encode_marker's payloads
         self.encode_valid = self._compile_valid()
 
+    def continue_counter(self, previous: BrakeRateEncoder) -> None:
+        """Give the next frame the alive counter ``previous`` would have given it."""
+        self._e2e.next_counter = previous._e2e.next_counter
+
     def encode(
         self,
         rate_kpa_s: float | None,

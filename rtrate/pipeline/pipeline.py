@@ -105,7 +105,6 @@ class Pipeline:
 
     def __init__(self, config: Config, estimator: Estimator | None = None) -> None:
         self.config = config
-        self.estimator = estimator if estimator is not None else make_estimator(config)
         db = load_dbc(config.can.dbc_path)
         self.decoder = frame_decoder(db, config)
         can = config.can
@@ -124,14 +123,12 @@ class Pipeline:
         self._jump_s = config.timing.timestamp_jump_s
         # replay's: where process() hands what a silence owes before the frame ending it (below)
         self.idle_sink: IdleSink | None = None
-        self._estimator_code = ESTIMATOR_CODES.get(self.estimator.name, 15)
         # bound methods of the per-frame steps, looked up once
         self._tick = self.clock.tick
         self._note_pair = self.clock.note_pair
         self._add_p_i = self.pairer.add_p_i
         self._add_theta = self.pairer.add_theta
         self._pair = self.pairer.pair
-        self._update_values = values_update(self.estimator)
         self._encode_valid = self.rate_encoder.encode_valid
         # the totals that are not derived from the decoder's and the pairer's counts
         self._counters = PipelineCounters()
@@ -156,7 +153,40 @@ class Pipeline:
         self._p_d_value = inputs[_P_D].decode_data
         theta = inputs.get(_THETA_I)  # no identifier maps to THETA_I when it is None
         self._theta_value = theta.decode_data if theta is not None else lambda data: None
+        self._use(estimator if estimator is not None else make_estimator(config))
+
+    def _use(self, estimator: Estimator) -> None:
+        """Take ``estimator``, and bind what depends on it."""
+        self.estimator = estimator
+        self._estimator_code = ESTIMATOR_CODES.get(estimator.name, 15)
+        self._update_values = values_update(estimator)
         self._steady = steady_runs(self)  # process_many's numpy path, where every step has one
+
+    def carry_on(self, previous: Pipeline, *, estimator: bool = True) -> bool:
+        """Go on from ``previous``, the daemon's pipeline before a reload (call before
+        :meth:`start`); True if its estimator was kept (never without ``estimator``: the
+        rebuild after a pipeline failure).
+
+        Each output message with the same identifier keeps its alive counter running, so the
+        receiver's E2E check sees no jump at a reload. Where the config's estimator, device,
+        gas, ambient and timing sections are the same, and a TI_SENSOR input is configured in
+        both or in neither, ``previous``'s estimator goes on with its state: a Kalman filter
+        stays warm and keeps its calibration (h_i·S_i, the p_d offset) instead of starting
+        cold at INITIALISING; the time the reload took is a gap it bridges, or a reset as
+        after any outage longer than its ``max_gap_s``. The DIAG totals start again.
+        """
+        if (self._rate_id, self._rate_ext) == (previous._rate_id, previous._rate_ext):
+            self.rate_encoder.continue_counter(previous.rate_encoder)
+        if (self._diag_id, self._diag_ext) == (previous._diag_id, previous._diag_ext):
+            self.diag_encoder.continue_counter(previous.diag_encoder)
+        new, old = self.config, previous.config
+        same = estimator and (
+            (new.estimator, new.device, new.gas, new.ambient, new.timing)
+            == (old.estimator, old.device, old.gas, old.ambient, old.timing)
+            and (new.can.theta_i is None) == (old.can.theta_i is None))
+        if same:
+            self._use(previous.estimator)
+        return same
 
     # -- frames -----------------------------------------------------------------------
     def process(self, frame: CanFrame) -> list[CanFrame]:
