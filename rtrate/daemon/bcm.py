@@ -22,10 +22,17 @@ What this relies on, from the kernel's net/can/bcm.c (Linux 4.x to 6.x):
   and by a share of the phase error. A ``TX_SETUP`` of the running job with ``SETTIMER``
   but not STARTTIMER, and the same number of frames, changes the interval from the next
   frame on without restarting the timer or the sequence.
-* ``TX_DELETE`` cancels the timer and waits for a running transmission to finish.
+* ``TX_SETUP`` with ``SETTIMER`` and both intervals zero cancels the timer (waiting for a
+  running transmission) and keeps the job; ``TX_DELETE`` then removes it.
+* With procfs, ``/proc/net/can-bcm/<socket inode>`` lists the socket's jobs, each with
+  "# sent N": the frames the kernel handed to the interface (``frames_abs``; Linux 6.1
+  counts only those ``can_send`` took, as a vCAN test with the link down and up shows).
 
-Counting what a job sent (:meth:`CyclicSender.stop`): a CAN_RAW socket on the same
-interface hears the job's frames (the kernel loops every frame sent back to the host's
+Counting what a job sent (:meth:`CyclicSender.stop`): the stop halts the job's timer and
+reads the kernel's own count from procfs, which no delay of the loopback can make wrong
+(under a loaded emulator an echo came later than ECHO_WAIT_S, the frame was sent again
+by the loop, and the bus carried one alive counter twice). Where procfs does not say, a
+CAN_RAW socket on the same interface hears the job's frames (the kernel loops every frame sent back to the host's
 other sockets; its filter lets them in only while a job runs), and the frames its full
 queue dropped (a loop that did not read it for seconds) count too; a frame the kernel
 could not send (the link went down) is not heard. After the delete, a frame sent just before it
@@ -40,6 +47,8 @@ the wire, an echo later than ECHO_WAIT_S is taken for a frame not sent.
 from __future__ import annotations
 
 import math
+import os
+import re
 import select
 import socket
 import struct
@@ -78,6 +87,8 @@ _HEAD_SIZE = (_HEAD.size + 7) & ~7
 _PAD = bytes(_HEAD_SIZE - _HEAD.size)
 _FRAME = struct.Struct("=IB3x8s")  # struct can_frame
 _RULE = struct.Struct("=II")  # struct can_filter: can_id, can_mask
+# a transmit job's line in /proc/net/can-bcm/<inode> (net/can/bcm.c, bcm_proc_show)
+_SENT = re.compile(r"^tx_op: .*# sent (\d+)$", re.MULTILINE)
 
 
 class Stopped(NamedTuple):
@@ -133,6 +144,8 @@ class CyclicSender:
         self._echo = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
         try:
             self._sock.connect((channel,))
+            # (bcm_connect names the socket's procfs entry after its inode)
+            self._proc_path = f"/proc/net/can-bcm/{os.fstat(self._sock.fileno()).st_ino}"
             self._echo.setblocking(False)
             self._echo.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
             self._heard_frames = RawCanSocket(self._echo, channel)
@@ -219,18 +232,25 @@ class CyclicSender:
     def stop(self) -> Stopped:
         """End the running job; how many frames it sent (Stopped(0, False) if none ran).
 
-        The frames heard back count, after waiting up to ECHO_WAIT_S for one that may have
-        gone out just before the delete (one was due: the last heard + the interval). Only
-        if the echo socket cannot be read is the stop ``ambiguous``, that frame counted as
-        sent.
+        The kernel's count once the timer is halted (procfs, see the module docstring);
+        without it the frames heard back, after waiting up to ECHO_WAIT_S for one that may
+        have gone out just before the halt (one was due: the last heard + the interval).
+        Only if the echo socket cannot be read then is the stop ``ambiguous``, that frame
+        counted as sent.
         """
         if not self._running:
             return Stopped(0, False)
         self._running = False
         self._steer_at = math.inf
         try:
-            self._command(socket.CAN_BCM_TX_DELETE)
+            interval = self._interval_s
+            self._setup(socket.CAN_BCM_SETTIMER, 0.0)  # halts the timer, keeps the job
             deleted = self._wall()
+            sent = self._kernel_count()
+            self._command(socket.CAN_BCM_TX_DELETE)
+            if sent is not None:
+                return Stopped(sent, False)
+            self._interval_s = interval  # (what _due_by measures from)
             try:
                 self._listen()
                 if self._due_by(deleted):
@@ -251,9 +271,20 @@ class CyclicSender:
             self._sock.close()
             self._echo.close()
 
+    def _kernel_count(self) -> int | None:
+        """The frames the kernel sent for the job ("# sent" in procfs), or None where procfs
+        does not say (not mounted, another format)."""
+        try:
+            with open(self._proc_path, encoding="ascii", errors="replace") as entry:
+                text = entry.read()
+        except OSError:
+            return None
+        counts = _SENT.findall(text)
+        return int(counts[0]) if len(counts) == 1 else None
+
     def _setup(self, flags: int, interval_s: float) -> None:
-        """TX_SETUP of the job's frames with ``flags``, count 0, ival2 ``interval_s``."""
-        micros = max(1, round(interval_s * 1e6))
+        """TX_SETUP of the job's frames with ``flags``, count 0, ival2 ``interval_s`` (0: none)."""
+        micros = max(1, round(interval_s * 1e6)) if interval_s > 0.0 else 0
         head = _HEAD.pack(socket.CAN_BCM_TX_SETUP, flags, 0, 0, 0,
                           micros // 1_000_000, micros % 1_000_000, self._raw_id, self._nframes)
         self._sock.send(head + _PAD + self._body)

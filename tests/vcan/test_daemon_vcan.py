@@ -328,6 +328,33 @@ def test_a_kernel_job_counts_the_frames_its_full_echo_queue_dropped(
         sender.close()
 
 
+@pytest.mark.parametrize("count_from", ["kernel", "echo"])
+def test_a_stop_counts_what_went_out_from_the_kernels_count_else_from_the_echo(
+        vcan_channel: str, make_bus: Any, count_from: str) -> None:
+    """The stop takes the kernel's own count (procfs) where it can read it, whatever the
+    echo socket heard: here that hears nothing from the start on, as when the loopback
+    comes late; where procfs does not say, it counts what the echo socket heard."""
+    from rtrate.daemon.bcm import CyclicSender
+
+    rx = make_bus(can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
+    sender = CyclicSender(vcan_channel)
+    try:
+        sender.start(RATE_ID, True, [bytes([i]) * 8 for i in range(16)], 0.010)
+        if count_from == "kernel":
+            sender._hear(None)  # the echo socket's filter: nothing
+        else:
+            sender._proc_path = "/proc/net/can-bcm/none"
+        time.sleep(0.2)
+        sent, ambiguous = sender.stop()
+        time.sleep(0.03)
+        seen = 0
+        while rx.recv(0.0) is not None:
+            seen += 1
+        assert (sent, ambiguous) == (seen, False) and seen >= 15, (sent, seen)
+    finally:
+        sender.close()
+
+
 def _divergence(heard: list[Any], produced: list[Any], service: Service) -> str:
     """Where the frames heard on the bus and those the pipeline produced as sent part."""
     i = next((k for k, (m, f) in enumerate(zip(heard, produced)) if bytes(m.data) != f.data),
