@@ -59,12 +59,8 @@ def _rejected(record: logging.LogRecord, case: BadConfig) -> bool:
             and case.fragment in message and record.levelno == logging.ERROR)
 
 
-@pytest.mark.parametrize("case", CASES, ids=lambda c: c.id)
-def test_a_bad_reload_keeps_the_running_config_pipeline_bus_and_valid_output(
-        tmp_path: Path, caplog: pytest.LogCaptureFixture, case: BadConfig) -> None:
-    caplog.set_level(logging.INFO, logger="rtrate")
-    channel = unique_channel()
-    path = write_config(tmp_path / "rtrate.yaml", channel)
+def _flowing(path: Path) -> tuple[FakeClock, Medium, Service]:
+    """The service of the config at ``path`` on the fake bus, 0.1 s into 0.3 s of valid pairs."""
     clock = FakeClock(base=T0 - 0.01)
     medium = Medium(clock)
     medium.deliver(stream(0.3, lambda t: 200.0 + 100.0 * t, lambda t: 1.0), delay_s=1e-4)
@@ -72,6 +68,16 @@ def test_a_bad_reload_keeps_the_running_config_pipeline_bus_and_valid_output(
                       bus_factory=medium.factory)
     service.start()
     run_until(service, clock, T0 + 0.1)
+    return clock, medium, service
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: c.id)
+def test_a_bad_reload_keeps_the_running_config_pipeline_bus_and_valid_output(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture, case: BadConfig) -> None:
+    caplog.set_level(logging.INFO, logger="rtrate")
+    channel = unique_channel()
+    path = write_config(tmp_path / "rtrate.yaml", channel)
+    clock, medium, service = _flowing(path)
     before = service.config, service.pipeline, service.bus
     case.make(path, config_text(channel))
     assert service.reload() is False
@@ -216,13 +222,7 @@ def test_a_reload_keeps_the_alive_counters_and_an_unchanged_estimator_going(
     channel = unique_channel()
     kalman = {"kind: isothermal": "kind: kalman"}
     path = write_config(tmp_path / "rtrate.yaml", channel, extra=kalman)
-    clock = FakeClock(base=T0 - 0.01)
-    medium = Medium(clock)
-    medium.deliver(stream(0.3, lambda t: 200.0 + 100.0 * t, lambda t: 1.0), delay_s=1e-4)
-    service = Service(load_config(path), load_config=lambda: load_config(path), clock=clock,
-                      bus_factory=medium.factory)
-    service.start()
-    run_until(service, clock, T0 + 0.1)
+    clock, medium, service = _flowing(path)
     estimator = service.pipeline.estimator
     write_config(path, channel, extra=kalman | change)
     t_reload = clock.time()
