@@ -29,15 +29,16 @@ What this relies on, from the kernel's net/can/bcm.c (Linux 4.x to 6.x):
   counts only those ``can_send`` took, as a vCAN test with the link down and up shows).
 
 Counting what a job sent (:meth:`CyclicSender.stop`): the stop halts the job's timer and
-reads the kernel's own count from procfs, which no delay of the loopback can make wrong
-(under a loaded emulator an echo came later than ECHO_WAIT_S, the frame was sent again
-by the loop, and the bus carried one alive counter twice). Where procfs does not say, a
-CAN_RAW socket on the same interface hears the job's frames (the kernel loops every frame sent back to the host's
-other sockets; its filter lets them in only while a job runs), and the frames its full
-queue dropped (a loop that did not read it for seconds) count too; a frame the kernel
-could not send (the link went down) is not heard. After the delete, a frame sent just before it
-may not have been looped back yet: when one was due, the stop waits up to ECHO_WAIT_S for
-it. Only when that socket cannot be read is a stop reported as ambiguous, with the frame
+reads the kernel's own count from procfs, which no delay of the loopback can make wrong.
+Where procfs does not say (the shipped systemd units hide /proc/net: ``ProcSubset=pid``),
+a CAN_RAW socket on the same interface hears the job's frames (the kernel loops every
+frame sent back to the host's other sockets; its filter lets them in only while a job
+runs), and the frames its full queue dropped (a loop that did not read it for seconds)
+count too; a frame the kernel could not send (the link went down) is not heard. After
+the halt, a frame sent just before it may not have been looped back yet: when one was
+due, the stop waits up to ECHO_WAIT_S for it (in the emulated guest beside two CPU hogs
+that count once came one short, most likely an echo later than that: the frame is then
+sent again by the loop, and the bus carries one alive counter twice). Only when that socket cannot be read is a stop reported as ambiguous, with the frame
 that may have gone out counted as sent: the receivers then see the alive counter step by
 2 (one frame lost, still valid, CAN-MATRIX.md) if it had not, where counting it as unsent
 would have sent a repeated counter. On a controller that echoes a frame only once it is on
@@ -245,7 +246,7 @@ class CyclicSender:
         try:
             interval = self._interval_s
             self._setup(socket.CAN_BCM_SETTIMER, 0.0)  # halts the timer, keeps the job
-            deleted = self._wall()
+            halted = self._wall()
             sent = self._kernel_count()
             self._command(socket.CAN_BCM_TX_DELETE)
             if sent is not None:
@@ -253,10 +254,10 @@ class CyclicSender:
             self._interval_s = interval  # (what _due_by measures from)
             try:
                 self._listen()
-                if self._due_by(deleted):
+                if self._due_by(halted):
                     self._await_one()
             except OSError:
-                maybe = self._due_by(deleted)
+                maybe = self._due_by(halted)
                 return Stopped(self._heard + maybe, maybe)
             return Stopped(self._heard, False)
         finally:

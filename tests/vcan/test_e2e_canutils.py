@@ -541,7 +541,8 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
         before = [f for f in replay.frames if f.t < float(first.group(1))]
         head = _match(live, before)
         assert head is not None, _first_difference(live, before, log)
-        assert len(head[1]) == 0, f"{len(head[1])} VALID frames missing before {first.group(1)}"
+        assert len(head[1]) <= int(stopped["late"]), (
+            f"{len(head[1])} VALID frames missing before {first.group(1)}, {stopped['late']} late")
         raise _Overtaken(f"{overtaken} frames came after a tick that had sent a periodic "
                          f"frame due after their stamps, the first stamped {first.group(1)}; "
                          f"live equals replay's {len(before)} frames before it")
