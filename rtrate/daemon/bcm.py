@@ -31,7 +31,9 @@ What this relies on, from the kernel's net/can/bcm.c (Linux 4.x to 6.x):
 Counting what a job sent (:meth:`CyclicSender.stop`): the stop halts the job's timer and
 reads the kernel's own count from procfs, which no delay of the loopback can make wrong.
 Where procfs does not say (the shipped systemd units hide /proc/net: ``ProcSubset=pid``),
-a CAN_RAW socket on the same interface hears the job's frames (the kernel loops every
+or the link went down during the job (the kernel counts a frame it handed to an interface
+that is going down, which can still drop it: vcan drops the loopback of a link no longer
+running, so candump never sees it), a CAN_RAW socket on the same interface hears the job's frames (the kernel loops every
 frame sent back to the host's other sockets; its filter lets them in only while a job
 runs), and the frames its full queue dropped (a loop that did not read it for seconds)
 count too; a frame the kernel could not send (the link went down) is not heard. After
@@ -176,6 +178,7 @@ class CyclicSender:
         self._steer_at = math.inf
         self._drops_seen = 0  # the echo socket's drop count, as last read
         self._lost_since_steer = False
+        self._link_went_down = False  # the echo socket reported the link down during the job
 
     def start(self, can_id: int, extended: bool, payloads: Sequence[bytes], period_s: float) -> None:
         """Send ``payloads[0]`` now and the next one every ``period_s``, from the first again
@@ -191,6 +194,7 @@ class CyclicSender:
         self._hear(raw_id)
         self._heard, self._first_s, self._last_s = 0, math.nan, math.nan
         self._drops_seen, self._lost_since_steer = self._echo_drops(), False
+        self._link_went_down = False
         self._steered = (0, math.nan)
         self._started_wall = self._wall()
         self._setup(socket.CAN_BCM_SETTIMER | socket.CAN_BCM_STARTTIMER, period_s - self.lag_s)
@@ -249,11 +253,13 @@ class CyclicSender:
             halted = self._wall()
             sent = self._kernel_count()
             self._command(socket.CAN_BCM_TX_DELETE)
-            if sent is not None:
-                return Stopped(sent, False)
             self._interval_s = interval  # (what _due_by measures from)
             try:
                 self._listen()
+                # the kernel's count, unless the link went down meanwhile (see the module
+                # docstring): the echoes then count what went out
+                if sent is not None and not self._link_went_down:
+                    return Stopped(sent, False)
                 if self._due_by(halted):
                     self._await_one()
             except OSError:
@@ -313,6 +319,7 @@ class CyclicSender:
         try:
             count, first, last = heard_frames.skim()
         except OSError:  # a link that went down leaves its error on it, reported once
+            self._link_went_down = True
             count, first, last = heard_frames.skim()
         if count:
             if self._heard == 0:

@@ -355,6 +355,42 @@ def test_a_stop_counts_what_went_out_from_the_kernels_count_else_from_the_echo(
         sender.close()
 
 
+def test_a_stop_after_the_link_went_down_counts_the_echoes_not_the_kernel(
+        own_vcan: str, ip_tool: str) -> None:
+    """A job whose link went down and came back: the kernel's count would include frames
+    handed to the interface while it was going down, which it may drop, so the stop counts
+    the echoes heard (what a receiver on the interface got)."""
+    import can
+
+    from rtrate.daemon.bcm import CyclicSender
+
+    rx = can.Bus(interface="socketcan", channel=own_vcan, ignore_config=True,
+                 can_filters=[{"can_id": RATE_ID, "can_mask": 0x1FFFFFFF, "extended": True}])
+    sender = CyclicSender(own_vcan)
+    try:
+        sender.start(RATE_ID, True, [bytes([i]) * 8 for i in range(16)], 0.010)
+        time.sleep(0.1)
+        _run(ip_tool, "link", "set", "down", "dev", own_vcan)
+        time.sleep(0.05)
+        _run(ip_tool, "link", "set", "up", "dev", own_vcan)
+        time.sleep(0.1)
+        sent, ambiguous = sender.stop()
+        time.sleep(0.03)
+        seen = 0
+        while True:
+            try:
+                if rx.recv(0.0) is None:
+                    break
+            except can.CanOperationError:  # the link's error, reported once
+                continue
+            seen += 1
+        assert sender._link_went_down
+        assert (sent, ambiguous) == (seen, False) and seen >= 10, (sent, seen)
+    finally:
+        sender.close()
+        rx.shutdown()
+
+
 def _divergence(heard: list[Any], produced: list[Any], service: Service) -> str:
     """Where the frames heard on the bus and those the pipeline produced as sent part."""
     i = next((k for k, (m, f) in enumerate(zip(heard, produced)) if bytes(m.data) != f.data),
