@@ -175,8 +175,7 @@ def test_a_pipeline_exception_rebuilds_the_pipeline_and_output_continues(
     run_until(service, clock, T0 + 0.06)
     assert service.stats.pipeline_errors == 1 and service.pipeline is not first
     assert service.pipeline.estimator is not first.estimator  # the failed one's state is not kept
-    counters = [m.data[6] & 0x0F for _, m in medium.sent if m.arbitration_id == RATE_ID]
-    assert all((b - a) % 16 == 1 for a, b in pairwise(counters))  # but the alive counter goes on
+    assert all(step == 1 for step in medium.alive_steps(RATE_ID))  # but the alive counter goes on
     assert sent_statuses(service, medium)[-1] == RateStatus.INVALID_INPUT
     assert RateStatus.VALID in sent_statuses(service, medium, after_wall=T0 + 0.02)
     service.stop()

@@ -295,9 +295,8 @@ def test_stop_reload_and_bus_faults_end_the_kernel_job(tmp_path: Path) -> None:
     last = medium.sent[-1][1]
     assert last.arbitration_id == RATE_ID
     assert service.pipeline.describe_rate_frame(bytes(last.data))[2] == RateStatus.NOT_AVAILABLE
-    counters = [m.data[6] & 0x0F for _, m in medium.sent if m.arbitration_id == RATE_ID]
     # the alive counter steps by one, also across the reload (Pipeline.carry_on)
-    assert all((b - a) % 16 == 1 for a, b in itertools.pairwise(counters))
+    assert all(step == 1 for step in medium.alive_steps(RATE_ID))
 
 
 def _going_stale(tmp_path: Path) -> Pipeline:

@@ -204,12 +204,6 @@ def test_sighup_with_each_bad_config_to_a_running_daemon_process(tmp_path: Path)
     assert "Traceback" not in text and "<6>rtrate.daemon: stopped (SIGTERM)" in text
 
 
-def _alive_steps(medium: Medium, ident: int) -> list[int]:
-    """How the alive counter moved from frame to frame of ``ident`` on the bus (1: no jump)."""
-    counters = [m.data[6] & 0x0F for _, m in medium.sent if m.arbitration_id == ident]
-    return [(b - a) % 16 for a, b in pairwise(counters)]
-
-
 @pytest.mark.parametrize("change", [{}, {"container_volume_m3: 4.0e-5": "container_volume_m3: 4.1e-5"}],
                          ids=["same-estimator", "new-device"])
 def test_a_reload_keeps_the_alive_counters_and_an_unchanged_estimator_going(
@@ -229,7 +223,7 @@ def test_a_reload_keeps_the_alive_counters_and_an_unchanged_estimator_going(
     assert service.reload()
     run_until(service, clock, T0 + 0.2)
     service.stop()
-    assert set(_alive_steps(medium, RATE_ID)) == set(_alive_steps(medium, DIAG_ID)) == {1}
+    assert set(medium.alive_steps(RATE_ID)) == set(medium.alive_steps(DIAG_ID)) == {1}
     kept = not change
     assert (service.pipeline.estimator is estimator) is kept
     assert ("estimator kept" if kept else "estimator started anew") in caplog.text

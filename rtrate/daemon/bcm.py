@@ -30,17 +30,19 @@ What this relies on, from the kernel's net/can/bcm.c (Linux 4.x to 6.x):
 
 Counting what a job sent (:meth:`CyclicSender.stop`): the stop halts the job's timer and
 reads the kernel's own count from procfs, which no delay of the loopback can make wrong.
-Where procfs does not say (the shipped systemd units hide /proc/net: ``ProcSubset=pid``),
-or the link went down during the job (the kernel counts a frame it handed to an interface
-that is going down, which can still drop it: vcan drops the loopback of a link no longer
-running, so candump never sees it), a CAN_RAW socket on the same interface hears the job's frames (the kernel loops every
-frame sent back to the host's other sockets; its filter lets them in only while a job
-runs), and the frames its full queue dropped (a loop that did not read it for seconds)
-count too; a frame the kernel could not send (the link went down) is not heard. After
-the halt, a frame sent just before it may not have been looped back yet: when one was
-due, the stop waits up to ECHO_WAIT_S for it (in the emulated guest beside two CPU hogs
-that count once came one short, most likely an echo later than that: the frame is then
-sent again by the loop, and the bus carries one alive counter twice). Only when that socket cannot be read is a stop reported as ambiguous, with the frame
+The echoes count instead where procfs does not say (the shipped systemd units hide
+/proc/net: ``ProcSubset=pid``), and where the link went down during the job: the kernel
+counts a frame it handed to an interface that is going down, which can still drop it
+(vcan drops the loopback of a link no longer running, so candump never sees it). A
+CAN_RAW socket on the same interface hears the job's frames (the kernel loops every frame
+sent back to the host's other sockets; its filter lets them in only while a job runs),
+and the frames its full queue dropped (a loop that did not read it for seconds) count
+too; a frame the kernel could not send is not heard. After the halt, a frame sent just
+before it may not have been looped back yet: when one was due, the stop waits up to
+ECHO_WAIT_S for it (in the emulated guest beside two CPU hogs that count once came one
+short, most likely an echo later than that: the frame is then sent again by the loop,
+and the bus carries one alive counter twice). Only when that socket cannot be read is a
+stop reported as ambiguous, with the frame
 that may have gone out counted as sent: the receivers then see the alive counter step by
 2 (one frame lost, still valid, CAN-MATRIX.md) if it had not, where counting it as unsent
 would have sent a repeated counter. On a controller that echoes a frame only once it is on
@@ -248,12 +250,10 @@ class CyclicSender:
         self._running = False
         self._steer_at = math.inf
         try:
-            interval = self._interval_s
-            self._setup(socket.CAN_BCM_SETTIMER, 0.0)  # halts the timer, keeps the job
+            self._tx_setup(socket.CAN_BCM_SETTIMER, 0)  # both intervals 0: the timer halts
             halted = self._wall()
             sent = self._kernel_count()
             self._command(socket.CAN_BCM_TX_DELETE)
-            self._interval_s = interval  # (what _due_by measures from)
             try:
                 self._listen()
                 # the kernel's count, unless the link went down meanwhile (see the module
@@ -290,12 +290,16 @@ class CyclicSender:
         return int(counts[0]) if len(counts) == 1 else None
 
     def _setup(self, flags: int, interval_s: float) -> None:
-        """TX_SETUP of the job's frames with ``flags``, count 0, ival2 ``interval_s`` (0: none)."""
-        micros = max(1, round(interval_s * 1e6)) if interval_s > 0.0 else 0
-        head = _HEAD.pack(socket.CAN_BCM_TX_SETUP, flags, 0, 0, 0,
-                          micros // 1_000_000, micros % 1_000_000, self._raw_id, self._nframes)
-        self._sock.send(head + _PAD + self._body)
+        """TX_SETUP of the job's frames with ``flags``, count 0, ival2 ``interval_s``."""
+        micros = max(1, round(interval_s * 1e6))
+        self._tx_setup(flags, micros)
         self._interval_s = micros / 1e6
+
+    def _tx_setup(self, flags: int, ival2_us: int) -> None:
+        """The TX_SETUP message itself: the job's frames, count 0, ival2 ``ival2_us``."""
+        head = _HEAD.pack(socket.CAN_BCM_TX_SETUP, flags, 0, 0, 0,
+                          ival2_us // 1_000_000, ival2_us % 1_000_000, self._raw_id, self._nframes)
+        self._sock.send(head + _PAD + self._body)
 
     def _command(self, opcode: int) -> None:
         self._sock.send(_HEAD.pack(opcode, 0, 0, 0, 0, 0, 0, self._raw_id, 0) + _PAD)

@@ -9,6 +9,7 @@ and every ``ScriptedBus`` the daemon opens is a view on it. Nothing waits in rea
 from __future__ import annotations
 
 import bisect
+import itertools
 import uuid
 from collections import deque
 from collections.abc import Iterable
@@ -100,6 +101,12 @@ class Medium:
     def sent_frames(self, arbitration_id: int | None = None) -> list[can.Message]:
         """Messages the daemon sent (of one id)."""
         return [m for _, m in self.sent if arbitration_id is None or m.arbitration_id == arbitration_id]
+
+    def alive_steps(self, arbitration_id: int) -> list[int]:
+        """How the alive counter (byte 6, low nibble) moved from each sent frame of one id
+        to the next: 1 everywhere when the receiver's E2E check sees no jump."""
+        counters = [m.data[6] & 0x0F for m in self.sent_frames(arbitration_id)]
+        return [(b - a) % 16 for a, b in itertools.pairwise(counters)]
 
 
 class ScriptedBus(can.BusABC):

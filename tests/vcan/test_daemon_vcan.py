@@ -257,6 +257,22 @@ def test_a_batch_read_gives_what_reads_one_by_one_give(make_bus: Any) -> None:
                               pytest.approx(float("nan"), nan_ok=True))
 
 
+def _heard(rx: Any) -> list[Any]:
+    """The messages queued on the python-can bus ``rx`` (a link's error, which the socket
+    reports once after the link went down, skipped)."""
+    import can
+
+    heard = []
+    while True:
+        try:
+            msg = rx.recv(0.0)
+        except can.CanOperationError:
+            continue
+        if msg is None:
+            return heard
+        heard.append(msg)
+
+
 def test_a_kernel_job_cycles_its_frames_holds_its_period_and_stop_counts_what_went_out(
         vcan_channel: str, make_bus: Any) -> None:
     """rtrate.daemon.bcm.CyclicSender on the real CAN_BCM: the first frame at once, then
@@ -277,9 +293,7 @@ def test_a_kernel_job_cycles_its_frames_holds_its_period_and_stop_counts_what_we
             time.sleep(0.02)
         sent, ambiguous = sender.stop()
         time.sleep(0.03)
-        seen = []
-        while (msg := rx.recv(0.0)) is not None:
-            seen.append(msg)
+        seen = _heard(rx)
         assert [bytes(m.data) for m in seen] == [payloads[j % 5] for j in range(len(seen))]
         # (1 s and the last sleep's overrun: about 101 to 104)
         assert (sent, ambiguous) == (len(seen), False) and 70 <= len(seen) <= 105, sent
@@ -295,9 +309,7 @@ def test_a_kernel_job_cycles_its_frames_holds_its_period_and_stop_counts_what_we
         sender.start(RATE_ID, True, payloads, 0.010)
         sent, ambiguous = sender.stop()
         time.sleep(0.03)
-        again = []
-        while (msg := rx.recv(0.0)) is not None:
-            again.append(bytes(msg.data))
+        again = [bytes(msg.data) for msg in _heard(rx)]
         assert again == payloads[:len(again)] and 1 <= len(again) <= 2
         assert (sent, ambiguous) == (len(again), False)
     finally:
@@ -319,9 +331,7 @@ def test_a_kernel_job_counts_the_frames_its_full_echo_queue_dropped(
         time.sleep(0.4)  # about 40 frames, a few of which the echo queue holds
         sent, ambiguous = sender.stop()
         time.sleep(0.03)
-        seen = 0
-        while rx.recv(0.0) is not None:
-            seen += 1
+        seen = len(_heard(rx))
         assert sender._echo_drops() > 0, "the echo queue did not overflow"
         assert (sent, ambiguous) == (seen, False) and seen >= 30
     finally:
@@ -347,9 +357,7 @@ def test_a_stop_counts_what_went_out_from_the_kernels_count_else_from_the_echo(
         time.sleep(0.2)
         sent, ambiguous = sender.stop()
         time.sleep(0.03)
-        seen = 0
-        while rx.recv(0.0) is not None:
-            seen += 1
+        seen = len(_heard(rx))
         assert (sent, ambiguous) == (seen, False) and seen >= 15, (sent, seen)
     finally:
         sender.close()
@@ -376,14 +384,7 @@ def test_a_stop_after_the_link_went_down_counts_the_echoes_not_the_kernel(
         time.sleep(0.1)
         sent, ambiguous = sender.stop()
         time.sleep(0.03)
-        seen = 0
-        while True:
-            try:
-                if rx.recv(0.0) is None:
-                    break
-            except can.CanOperationError:  # the link's error, reported once
-                continue
-            seen += 1
+        seen = len(_heard(rx))
         assert sender._link_went_down
         assert (sent, ambiguous) == (seen, False) and seen >= 10, (sent, seen)
     finally:
