@@ -20,6 +20,7 @@ import time
 from itertools import pairwise
 from pathlib import Path
 
+import cantools
 import pytest
 
 from rtrate.config.model import load_config
@@ -42,6 +43,7 @@ from tests.support.fakes import (
 from tests.synth import T0, stream
 
 REPO = Path(__file__).resolve().parent.parent
+DBC = REPO / "dbc" / "rtrate.dbc"
 
 
 def _restore(path: Path, channel: str) -> None:
@@ -236,3 +238,39 @@ def test_a_reload_keeps_the_alive_counters_and_an_unchanged_estimator_going(
     # (DEGRADED: this synthetic drive never lets the filter converge)
     estimates = statuses.count(int(RateStatus.VALID)) + statuses.count(int(RateStatus.DEGRADED))
     assert estimates >= 80, statuses
+
+
+def test_a_reload_carries_the_diag_totals_and_the_status_line_counts_on(tmp_path: Path) -> None:
+    # five sensor frames missing from the alive counters' sequence at 30-33 ms, a reload
+    # at 100 ms: RTRATE_DIAG's totals (page 1: received, rejected, lost) and the status
+    # line's never fall back to zero after it, and go on counting from where they were
+    channel = unique_channel()
+    path = write_config(tmp_path / "rtrate.yaml", channel)
+    clock = FakeClock(base=T0 - 0.01)
+    medium = Medium(clock)
+    frames = stream(0.3, lambda t: 200.0 + 100.0 * t, lambda t: 1.0, skip=lambda t: 0.030 < t < 0.033)
+    medium.deliver(frames, delay_s=1e-4)
+    service = Service(load_config(path), load_config=lambda: load_config(path), clock=clock,
+                      bus_factory=medium.factory)
+    service.start()
+    run_until(service, clock, T0 + 0.1)
+    before = service.pipeline.counters
+    assert before.lost_frames == 5 and before.accepted > 150
+    assert service.reload()
+    run_until(service, clock, T0 + 0.25)
+    after = service.pipeline.counters
+    status = service.status_line()
+    service.stop()
+    received = sum(T0 + 0.1 <= f.timestamp_s < T0 + 0.25 for f in frames)
+    # (give or take the frames the reload's instant and the stop put on either side)
+    assert before.accepted + received - 4 <= after.accepted <= before.accepted + received + 4
+    assert after.lost_frames == 5 and after.rejected == before.rejected == 0
+    assert f"({after.accepted} sensor ok)" in status
+    diag = cantools.database.load_file(DBC).get_message_by_name("RTRATE_DIAG")
+    pages = [(t, diag.decode(m.data, decode_choices=False)) for t, m in medium.sent
+             if m.arbitration_id == DIAG_ID and m.data[0] & 0x0F == 1]
+    rx = [p["DIAG_RxSensorFrames"] for _, p in pages]
+    assert rx == sorted(rx) and rx[-1] > before.accepted, rx
+    assert [p["DIAG_LostFrames"] for t, p in pages if t > T0 + 0.05] == [5] * len(
+        [t for t, _ in pages if t > T0 + 0.05])
+    assert any(t > T0 + 0.1 for t, _ in pages)

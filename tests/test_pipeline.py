@@ -187,3 +187,30 @@ def test_a_frame_without_a_finite_timestamp_is_dropped_and_counted() -> None:
     _, clean = run(frames)
     assert out == clean
     assert pipeline.counters.bad_timestamps == 3
+
+
+def test_a_pipeline_that_carries_on_goes_on_with_the_totals_and_the_unreported_sticky_bits() -> None:
+    # the daemon's reload: the new pipeline's totals start from the old one's, and a TX drop
+    # and a bus reopen that the old one's DIAG had not reported yet are in the new first page 0
+    from rtrate.values import HEALTH_BUS_REOPENED, HEALTH_TX_DROPS
+
+    old, _ = run(stream(0.05, lambda t: 200.0, lambda t: 1.0))
+    old.note_tx_dropped(2)
+    old.note_bus_reopen()
+    old.note_shed(7)
+    old.note_tx_late(3)
+    old.note_kernel_drops(4)
+    before, statuses = old.counters, old.outputs_by_status
+    new = Pipeline(CONFIG)
+    new.carry_on(old)
+    assert new.counters == before and new.outputs_by_status == statuses
+    out = new.start(T0 + 1.0)
+    for frame in stream(0.05, lambda t: 200.0, lambda t: 1.0):
+        out += new.process(frame._replace(timestamp_s=frame.timestamp_s + 1.0))
+    assert new.counters.accepted == 2 * before.accepted
+    assert new.counters.tx_dropped == 2 and new.counters.rx_shed == 7
+    pages = [DIAG.decode(f.data, decode_choices=False) for f in out if f.arbitration_id == DIAG_ID]
+    assert [p["DIAG_Page"] for p in pages] == [0, 1]
+    assert pages[0]["DIAG_Health"] & (HEALTH_TX_DROPS | HEALTH_BUS_REOPENED) == (
+        HEALTH_TX_DROPS | HEALTH_BUS_REOPENED)
+    assert pages[1]["DIAG_RxSensorFrames"] > before.accepted

@@ -397,7 +397,7 @@ class Service:
             return frames[k:]
         self.stats.rx_frames += shed
         self.stats.shed += shed
-        self.pipeline.note_shed(self.stats.shed)
+        self.pipeline.note_shed(shed)
         self._throttle.log("shed", self.clock.monotonic(), logging.WARNING,
                            "the loop fell behind: %d sensor frames older than %.0f ms when read "
                            "were shed (%d so far)", shed, self.config.timing.shed_after_s * 1e3,

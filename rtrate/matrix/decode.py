@@ -438,6 +438,12 @@ class FrameDecoder:
         """Input frames that gave a valid sample."""
         return sum([d._valid for d in self._by_quantity.values()])
 
+    def rejected_as(self, verdict: Verdict) -> int:
+        """Input frames rejected with ``verdict``, all inputs (``counts[verdict]`` without
+        building the whole mapping)."""
+        i = _INDEX[verdict]
+        return sum([d._rejected[i] for d in self._by_quantity.values()])
+
     @property
     def rejected_frames(self) -> int:
         """Input frames that gave no sample, for any reason (DIAG_RxRejected)."""

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 from rtrate.config.model import Config
 from rtrate.estimators import make_estimator
@@ -98,6 +98,15 @@ class PipelineCounters:
     rx_overflow: int = 0  # frames the kernel dropped from the daemon's full receive queue
     rx_shed: int = 0  # sensor frames the daemon read too late and skipped
     tx_late: int = 0  # frames the daemon did not send because they were too old
+    lost_frames: int = 0  # input frames missing from the alive counters' sequence
+
+    def plus(self, other: PipelineCounters) -> PipelineCounters:
+        """These totals and ``other``'s, field by field."""
+        return PipelineCounters(*[getattr(self, name) + getattr(other, name)
+                                  for name in _COUNTER_NAMES])
+
+
+_COUNTER_NAMES = tuple(f.name for f in fields(PipelineCounters))
 
 
 class Pipeline:
@@ -132,6 +141,7 @@ class Pipeline:
         self._encode_valid = self.rate_encoder.encode_valid
         # the totals that are not derived from the decoder's and the pairer's counts
         self._counters = PipelineCounters()
+        self._carried = PipelineCounters()  # the totals of the pipelines before a reload
         self._status_counts = [0] * 16  # BRAKE_RATE frames per RATE_Status value
         self._pair_values: MeasurementValues | None = None
         self._estimate_values: EstimateValues | Estimate | None = None
@@ -173,8 +183,13 @@ class Pipeline:
         both or in neither, ``previous``'s estimator goes on with its state: a Kalman filter
         stays warm and keeps its calibration (h_i·S_i, the p_d offset) instead of starting
         cold at INITIALISING; the time the reload took is a gap it bridges, or a reset as
-        after any outage longer than its ``max_gap_s``. The DIAG totals start again.
+        after any outage longer than its ``max_gap_s``. The totals (:attr:`counters`, the
+        RTRATE_DIAG counts, the frames per status) go on from ``previous``'s, and the sticky
+        health bits it had not yet reported are reported by the next DIAG cycle.
         """
+        self._carried = previous.counters
+        self._status_counts = [a + b for a, b in zip(self._status_counts, previous._status_counts)]
+        self._sticky_bits |= previous._sticky_bits
         if (self._rate_id, self._rate_ext) == (previous._rate_id, previous._rate_ext):
             self.rate_encoder.continue_counter(previous.rate_encoder)
         if (self._diag_id, self._diag_ext) == (previous._diag_id, previous._diag_ext):
@@ -412,23 +427,26 @@ class Pipeline:
     # -- state ------------------------------------------------------------------------
     @property
     def counters(self) -> PipelineCounters:
-        """Running totals since construction (a snapshot)."""
+        """Running totals since construction, and those :meth:`carry_on` took over (a snapshot)."""
         decoder = self.decoder
         sensor_frames = decoder.input_frames
-        return replace(
+        own = replace(
             self._counters,
             frames=sensor_frames + decoder.ignored_frames + decoder.error_frames,
             sensor_frames=sensor_frames,
             accepted=decoder.accepted_frames - self._counters.implausible,
             rejected=decoder.rejected_frames + self._counters.implausible,
-            beyond_sensor_range=decoder.counts[Verdict.BEYOND_SENSOR_RANGE],
+            beyond_sensor_range=decoder.rejected_as(Verdict.BEYOND_SENSOR_RANGE),
             unpaired=self.pairer.unpaired,
             bus_errors=self._counters.bus_errors + decoder.error_frames,
+            lost_frames=decoder.lost_frames,
         )
+        return own.plus(self._carried)
 
     @property
     def outputs_by_status(self) -> Counter[RateStatus]:
-        """BRAKE_RATE frames sent per RATE_Status since construction (a copy)."""
+        """BRAKE_RATE frames sent per RATE_Status since construction, and those :meth:`carry_on`
+        took over (a copy)."""
         return Counter({RateStatus(s): n for s, n in enumerate(self._status_counts) if n})
 
     @property
@@ -535,9 +553,9 @@ class Pipeline:
         """Count frames the kernel dropped from the full receive queue (SO_RXQ_OVFL)."""
         self._counters.rx_overflow += count
 
-    def note_shed(self, total: int) -> None:
-        """The daemon's running total of sensor frames shed unprocessed (it fell behind)."""
-        self._counters.rx_shed = total
+    def note_shed(self, count: int) -> None:
+        """Count sensor frames the daemon shed unprocessed (it fell behind)."""
+        self._counters.rx_shed += count
 
     def note_tx_late(self, count: int = 1) -> None:
         """Count frames not sent because they were too old when due to go out."""
@@ -583,9 +601,7 @@ class Pipeline:
     def _diag_snapshot(self, inputs_stale: bool, sticky: bool) -> DiagSnapshot:
         """What RTRATE_DIAG reports now (``sticky``: with the sticky health bits)."""
         estimate = self.last_estimate
-        counters = self._counters  # plus what the decoder counts
-        decoder = self.decoder
-        rejected = decoder.rejected_frames
+        totals = self.counters
         bits = estimate.health_bits if estimate else 0
         if sticky:
             bits |= self._sticky_bits
@@ -596,18 +612,18 @@ class Pipeline:
             health_bits=bits,
             reynolds=estimate.reynolds if estimate else 0.0,
             time_constant_s=estimate.time_constant_s if estimate else 0.0,
-            rx_sensor_frames=decoder.accepted_frames - counters.implausible,
-            rx_rejected=rejected + counters.implausible,
-            lost_frames=decoder.lost_frames,
-            bus_errors=counters.bus_errors + decoder.error_frames,
-            tx_dropped=counters.tx_dropped,
-            bus_reopens=counters.bus_reopens,
+            rx_sensor_frames=totals.accepted,
+            rx_rejected=totals.rejected,
+            lost_frames=totals.lost_frames,
+            bus_errors=totals.bus_errors,
+            tx_dropped=totals.tx_dropped,
+            bus_reopens=totals.bus_reopens,
             pd_offset_pa=estimate.pd_offset_pa if estimate else 0.0,
             heat_transfer_w_k=estimate.heat_transfer_w_k if estimate else 0.0,
             temp_innovation_k=estimate.temp_innovation_k if estimate else 0.0,
-            rx_overflow=counters.rx_overflow,
-            rx_shed=counters.rx_shed,
-            tx_late=counters.tx_late,
+            rx_overflow=totals.rx_overflow,
+            rx_shed=totals.rx_shed,
+            tx_late=totals.tx_late,
         )
 
 
