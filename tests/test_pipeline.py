@@ -189,12 +189,18 @@ def test_a_frame_without_a_finite_timestamp_is_dropped_and_counted() -> None:
     assert pipeline.counters.bad_timestamps == 3
 
 
-def test_a_pipeline_that_carries_on_goes_on_with_the_totals_and_the_unreported_sticky_bits() -> None:
-    # the daemon's reload: the new pipeline's totals start from the old one's, and a TX drop
-    # and a bus reopen that the old one's DIAG had not reported yet are in the new first page 0
+def test_a_pipeline_that_carries_on_goes_on_with_the_totals_inputs_and_unreported_sticky_bits() -> None:
+    # the daemon's reload, between two frames of one stream: the new pipeline's totals start
+    # from the old one's; a TX drop and a bus reopen that the old one's DIAG had not reported
+    # yet are in the new first page 0; the PI sample held before the reload pairs the first
+    # PD sample after it, and a PI frame lost right across it is counted lost
     from rtrate.values import HEALTH_BUS_REOPENED, HEALTH_TX_DROPS
 
-    old, _ = run(stream(0.05, lambda t: 200.0, lambda t: 1.0))
+    frames = stream(0.1, lambda t: 200.0, lambda t: 1.0)
+    first = [f for f in frames if f.timestamp_s < T0 + 0.0495]  # to PI 49 ms and PD 49.4 ms
+    second = [f for f in frames if f.timestamp_s >= T0 + 0.0495]
+    assert second[0].arbitration_id == 0x0CFF5080 and second[1].arbitration_id == 0x0CFF5181
+    old, _ = run(first)
     old.note_tx_dropped(2)
     old.note_bus_reopen()
     old.note_shed(7)
@@ -204,13 +210,32 @@ def test_a_pipeline_that_carries_on_goes_on_with_the_totals_and_the_unreported_s
     new = Pipeline(CONFIG)
     new.carry_on(old)
     assert new.counters == before and new.outputs_by_status == statuses
-    out = new.start(T0 + 1.0)
-    for frame in stream(0.05, lambda t: 200.0, lambda t: 1.0):
-        out += new.process(frame._replace(timestamp_s=frame.timestamp_s + 1.0))
-    assert new.counters.accepted == 2 * before.accepted
-    assert new.counters.tx_dropped == 2 and new.counters.rx_shed == 7
+    out = new.start(T0 + 0.0495)
+    # the PI frame of 50 ms is lost: the PD sample of 50.4 ms pairs with the one of 49 ms,
+    # held from before the reload, and the PI frame of 51 ms shows the counter gap
+    for frame in second[1:]:
+        out += new.process(frame)
+    after = new.counters
+    assert after.accepted == len(frames) - 1 and after.rejected == 0
+    assert after.lost_frames == 1 and after.unpaired == 0
+    assert after.tx_dropped == 2 and after.rx_shed == 7 and after.tx_late == 3
     pages = [DIAG.decode(f.data, decode_choices=False) for f in out if f.arbitration_id == DIAG_ID]
     assert [p["DIAG_Page"] for p in pages] == [0, 1]
     assert pages[0]["DIAG_Health"] & (HEALTH_TX_DROPS | HEALTH_BUS_REOPENED) == (
         HEALTH_TX_DROPS | HEALTH_BUS_REOPENED)
     assert pages[1]["DIAG_RxSensorFrames"] > before.accepted
+    assert pages[1]["DIAG_LostFrames"] == 1
+
+
+def test_a_pipeline_that_carries_on_from_another_input_message_checks_its_counter_afresh() -> None:
+    # PI on another identifier after the reload: its first frame is accepted whatever its
+    # counter, and no PI sample of the old message pairs the first PD sample
+    frames = stream(0.1, lambda t: 200.0, lambda t: 1.0)
+    old, _ = run([f for f in frames if f.timestamp_s < T0 + 0.05])
+    moved = replace(CONFIG, can=replace(CONFIG.can, p_i=replace(CONFIG.can.p_i, data_id=0x1235)))
+    new = Pipeline(moved)
+    new.carry_on(old)
+    new.start(T0 + 0.05)
+    pd = next(f for f in frames if f.timestamp_s >= T0 + 0.05 and f.arbitration_id == 0x0CFF5181)
+    new.process(pd)
+    assert new.counters.unpaired == 1 and new.counters.lost_frames == 0

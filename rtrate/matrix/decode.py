@@ -221,6 +221,20 @@ class SensorDecoder:
         """Accept the next frame whatever its counter (after start or an input timeout)."""
         self._expected = -1
 
+    def decodes_as(self, other: SensorDecoder) -> bool:
+        """Whether ``other`` reads the same frames into the same values with the same checks
+        (message layout, value signal and its scaling, E2E, data ID, sensor range)."""
+        return (self.quantity is other.quantity and self.layout == other.layout
+                and (self._value.name, self._scale, self._offset, self._e2e, self._data_id,
+                     self._sensor_min, self._sensor_max)
+                == (other._value.name, other._scale, other._offset, other._e2e, other._data_id,
+                    other._sensor_min, other._sensor_max))
+
+    def continue_counter(self, previous: SensorDecoder) -> None:
+        """Check the next frame's alive counter against the last one ``previous`` accepted
+        (a reload: the stream goes on, and a frame lost across it is counted)."""
+        self._expected = previous._expected
+
     @property
     def expected_counter(self) -> int:
         """The alive counter the compiled path accepts next; -1 when any is accepted (first frame)."""
@@ -408,6 +422,17 @@ class FrameDecoder:
                 decoder.reset_counter()
         else:
             self.decoder(quantity).reset_counter()
+
+    def carry_on(self, previous: FrameDecoder) -> tuple[Quantity, ...]:
+        """Continue the alive-counter checks of ``previous``'s inputs that decode as this
+        one's (:meth:`SensorDecoder.decodes_as`); the quantities continued."""
+        kept = []
+        for quantity, decoder in self._by_quantity.items():
+            before = previous._by_quantity.get(quantity)
+            if before is not None and decoder.decodes_as(before):
+                decoder.continue_counter(before)
+                kept.append(quantity)
+        return tuple(kept)
 
     def decoder(self, quantity: Quantity) -> SensorDecoder:
         """The decoder of ``quantity``; a ValueError lists the configured inputs."""

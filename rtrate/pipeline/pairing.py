@@ -39,6 +39,14 @@ class Pairer:
         self._p_i_t = None
         self._theta_t = None
 
+    def carry_on(self, previous: Pairer, *, p_i: bool, theta: bool) -> None:
+        """Hold ``previous``'s PI sample (``p_i``) and temperature sample (``theta``), if it
+        holds them: a reload, whose first PD sample then pairs as it would have before."""
+        if p_i:
+            self._p_i_t, self._p_i_pa = previous._p_i_t, previous._p_i_pa
+        if theta:
+            self._theta_t, self._theta_k = previous._theta_t, previous._theta_k
+
     @property
     def max_skew_s(self) -> float:
         """The pairing bound on |t_PD − t_PI|, with its slack (s)."""

@@ -185,8 +185,13 @@ class Pipeline:
         cold at INITIALISING; the time the reload took is a gap it bridges, or a reset as
         after any outage longer than its ``max_gap_s``. The totals (:attr:`counters`, the
         RTRATE_DIAG counts, the frames per status) go on from ``previous``'s, and the sticky
-        health bits it had not yet reported are reported by the next DIAG cycle.
+        health bits it had not yet reported are reported by the next DIAG cycle. Each input
+        that decodes as before keeps its alive-counter check going (a frame lost across the
+        reload is counted), and the PI and temperature samples ``previous`` held are held
+        on (the first PD sample after the reload pairs with the PI sample before it).
         """
+        inputs = self.decoder.carry_on(previous.decoder)
+        self.pairer.carry_on(previous.pairer, p_i=_P_I in inputs, theta=_THETA_I in inputs)
         self._carried = previous.counters
         self._status_counts = [a + b for a, b in zip(self._status_counts, previous._status_counts)]
         self._sticky_bits |= previous._sticky_bits
