@@ -206,8 +206,9 @@ def test_sighup_with_each_bad_config_to_a_running_daemon_process(tmp_path: Path)
     assert "Traceback" not in text and "<6>rtrate.daemon: stopped (SIGTERM)" in text
 
 
-@pytest.mark.parametrize("change", [{}, {"container_volume_m3: 4.0e-5": "container_volume_m3: 4.1e-5"}],
-                         ids=["same-estimator", "new-device"])
+@pytest.mark.parametrize("change", [{}, {"container_volume_m3: 4.0e-5": "container_volume_m3: 4.1e-5"},
+                                    {"shed_after_s: 0.1 ": "shed_after_s: 0.2 "}],
+                         ids=["same-estimator", "new-device", "new-timing"])
 def test_a_reload_keeps_the_alive_counters_and_an_unchanged_estimator_going(
         tmp_path: Path, caplog: pytest.LogCaptureFixture, change: dict[str, str]) -> None:
     # a Kalman filter with valid pairs flowing, then SIGHUP (the reload made on the fake
@@ -232,9 +233,14 @@ def test_a_reload_keeps_the_alive_counters_and_an_unchanged_estimator_going(
     statuses = [m.data[4] & 0x0F for t, m in medium.sent if m.arbitration_id == RATE_ID
                 and t_reload <= t < T0 + 0.2]
     initialising = statuses.count(int(RateStatus.INITIALISING))
-    # the new output clock's first keep-alive says INITIALISING either way; a cold filter's
-    # estimates do through its 10 ms warm-up
-    assert initialising == 1 if kept else initialising >= 8, statuses[:20]
+    # the output clock goes on where the timing section is the same: no INITIALISING frame
+    # where the filter goes on; a cold filter's estimates say so through its 10 ms warm-up
+    # (a new timing section: a new clock, and its first keep-alive too)
+    assert initialising == 0 if kept else initialising >= 8, statuses[:20]
+    clock_kept = "shed_after_s: 0.1 " not in change
+    assert ("output clock kept" if clock_kept else "output clock restarted") in caplog.text
+    if kept:
+        assert set(statuses) <= {int(RateStatus.VALID), int(RateStatus.DEGRADED)}, statuses
     # (DEGRADED: this synthetic drive never lets the filter converge)
     estimates = statuses.count(int(RateStatus.VALID)) + statuses.count(int(RateStatus.DEGRADED))
     assert estimates >= 80, statuses

@@ -239,3 +239,22 @@ def test_a_pipeline_that_carries_on_from_another_input_message_checks_its_counte
     pd = next(f for f in frames if f.timestamp_s >= T0 + 0.05 and f.arbitration_id == 0x0CFF5181)
     new.process(pd)
     assert new.counters.unpaired == 1 and new.counters.lost_frames == 0
+
+
+@pytest.mark.parametrize("kind", ["isothermal", "kalman"])
+def test_a_pipeline_that_carries_on_with_the_same_config_sends_what_one_pipeline_would(kind: str) -> None:
+    # a reload between two frames, the config unchanged: the bus carries what it would have
+    # without the reload, byte for byte (keep-alives, DIAG pages and their totals, estimates),
+    # also across an input outage (a RESET and INVALID_INPUT keep-alives) after the reload
+    config = replace(CONFIG, estimator=replace(CONFIG.estimator, kind=kind))
+    frames = stream(0.3, lambda t: 200.0 + 300.0 * t, lambda t: 1.0 + 2.0 * t,
+                    skip=lambda t: 0.03 < t < 0.033 or 0.2 < t < 0.24)
+    _, whole = run(frames, config)
+    for cut_s in (0.05, 0.125, 0.2):  # (the last in the outage: DIAG page 0 at 0.22 s)
+        k = next(i for i, f in enumerate(frames) if f.timestamp_s >= T0 + cut_s)
+        old, out = run(frames[:k], config)
+        new = Pipeline(config)
+        assert new.carry_on(old)
+        for frame in frames[k:]:
+            out += new.process(frame)
+        assert out == whole, cut_s

@@ -1004,14 +1004,17 @@ class Service:
         if new_bus is not None:
             self._open_cyclic()
         self.stats.reloads += 1
-        now = self.clock.time()
-        self._ref_t = now
-        self._emit(self._pipeline_call(lambda p: p.start(now)), Cause.START)
+        clock_kept = pipeline.clock.started  # (carry_on kept it: the next tick goes on)
+        if not clock_kept:
+            now = self.clock.time()
+            self._ref_t = now
+            self._emit(self._pipeline_call(lambda p: p.start(now)), Cause.START)
         if self._on_config is not None:
             self._on_config(config)
-        log.info("configuration reloaded from %s (%s; %s)", config.source or "<memory>",
+        log.info("configuration reloaded from %s (%s; %s; %s)", config.source or "<memory>",
                  "bus reopened" if reopen else "bus unchanged",
-                 "estimator kept" if kept else "estimator started anew")
+                 "estimator kept" if kept else "estimator started anew",
+                 "output clock kept" if clock_kept else "output clock restarted")
         return True
 
     # -- systemd ------------------------------------------------------------------------

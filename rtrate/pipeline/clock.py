@@ -118,6 +118,13 @@ class OutputClock:
         self._t_limit = -math.inf  # min(_next_diag_t, _jump_bound)
         self._idle_status = RateStatus.INITIALISING  # keep-alive status while no pairs flow
 
+    def carry_on(self, previous: OutputClock) -> None:
+        """Go on with ``previous``'s schedule, started or not (a pipeline built for the same
+        timing section, at a reload): the next keep-alive and RTRATE_DIAG page fall due when
+        and as they would have."""
+        for name in OutputClock.__slots__:
+            setattr(self, name, getattr(previous, name))
+
     # -- what is due ------------------------------------------------------------------
     @property
     def started(self) -> bool:

@@ -173,9 +173,14 @@ class Pipeline:
         self._steady = steady_runs(self)  # process_many's numpy path, where every step has one
 
     def carry_on(self, previous: Pipeline, *, estimator: bool = True) -> bool:
-        """Go on from ``previous``, the daemon's pipeline before a reload (call before
-        :meth:`start`); True if its estimator was kept (never without ``estimator``: the
-        rebuild after a pipeline failure).
+        """Go on from ``previous``, the daemon's pipeline before a reload (before this one
+        processes anything); True if its estimator was kept (never without ``estimator``:
+        the rebuild after a pipeline failure, whose output clock starts anew too).
+
+        Where the timing section is the same, the output goes on where it was: its clock
+        (the next keep-alive and RTRATE_DIAG page fall due as they would have, so the
+        caller does not :meth:`start` this pipeline), its last estimate and status, and the
+        running DIAG cycle's snapshot; an EBS then sees no INITIALISING frame at a reload.
 
         Each output message with the same identifier keeps its alive counter running, so the
         receiver's E2E check sees no jump at a reload. Where the config's estimator, device,
@@ -206,6 +211,10 @@ class Pipeline:
             and (new.can.theta_i is None) == (old.can.theta_i is None))
         if same:
             self._use(previous.estimator)
+        if estimator and new.timing == old.timing:
+            self.clock.carry_on(previous.clock)
+            self._pair_values, self._estimate_values = previous._pair_values, previous._estimate_values
+            self._last_status, self._diag_cycle = previous._last_status, previous._diag_cycle
         return same
 
     # -- frames -----------------------------------------------------------------------
