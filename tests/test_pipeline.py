@@ -219,6 +219,12 @@ def test_a_pipeline_that_carries_on_goes_on_with_the_totals_inputs_and_unreporte
     assert after.accepted == len(frames) - 1 and after.rejected == 0
     assert after.lost_frames == 1 and after.unpaired == 0
     assert after.tx_dropped == 2 and after.rx_shed == 7 and after.tx_late == 3
+    # RTRATE_DIAG's figures are the totals' (the snapshot writes them out for speed)
+    snap = new._diag_snapshot(False, False)
+    assert (snap.rx_sensor_frames, snap.rx_rejected, snap.lost_frames, snap.bus_errors,
+            snap.tx_dropped, snap.bus_reopens, snap.rx_overflow, snap.rx_shed, snap.tx_late) == (
+        after.accepted, after.rejected, after.lost_frames, after.bus_errors, after.tx_dropped,
+        after.bus_reopens, after.rx_overflow, after.rx_shed, after.tx_late)
     pages = [DIAG.decode(f.data, decode_choices=False) for f in out if f.arbitration_id == DIAG_ID]
     assert [p["DIAG_Page"] for p in pages] == [0, 1]
     assert pages[0]["DIAG_Health"] & (HEALTH_TX_DROPS | HEALTH_BUS_REOPENED) == (

@@ -615,7 +615,9 @@ class Pipeline:
     def _diag_snapshot(self, inputs_stale: bool, sticky: bool) -> DiagSnapshot:
         """What RTRATE_DIAG reports now (``sticky``: with the sticky health bits)."""
         estimate = self.last_estimate
-        totals = self.counters
+        # :attr:`counters`' figures, written out: idle, ten of these a second are most of the
+        # cost of a wake-up's advance (2.6 µs each on the host, through counters 8.7)
+        own, carried, decoder = self._counters, self._carried, self.decoder
         bits = estimate.health_bits if estimate else 0
         if sticky:
             bits |= self._sticky_bits
@@ -626,18 +628,18 @@ class Pipeline:
             health_bits=bits,
             reynolds=estimate.reynolds if estimate else 0.0,
             time_constant_s=estimate.time_constant_s if estimate else 0.0,
-            rx_sensor_frames=totals.accepted,
-            rx_rejected=totals.rejected,
-            lost_frames=totals.lost_frames,
-            bus_errors=totals.bus_errors,
-            tx_dropped=totals.tx_dropped,
-            bus_reopens=totals.bus_reopens,
+            rx_sensor_frames=decoder.accepted_frames - own.implausible + carried.accepted,
+            rx_rejected=decoder.rejected_frames + own.implausible + carried.rejected,
+            lost_frames=decoder.lost_frames + carried.lost_frames,
+            bus_errors=own.bus_errors + decoder.error_frames + carried.bus_errors,
+            tx_dropped=own.tx_dropped + carried.tx_dropped,
+            bus_reopens=own.bus_reopens + carried.bus_reopens,
             pd_offset_pa=estimate.pd_offset_pa if estimate else 0.0,
             heat_transfer_w_k=estimate.heat_transfer_w_k if estimate else 0.0,
             temp_innovation_k=estimate.temp_innovation_k if estimate else 0.0,
-            rx_overflow=totals.rx_overflow,
-            rx_shed=totals.rx_shed,
-            tx_late=totals.tx_late,
+            rx_overflow=own.rx_overflow + carried.rx_overflow,
+            rx_shed=own.rx_shed + carried.rx_shed,
+            tx_late=own.tx_late + carried.tx_late,
         )
 
 
