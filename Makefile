@@ -39,6 +39,7 @@ bench-vcan: $(STAMP)
 	$(VCAN_PY) bench/load_vcan.py --estimator isothermal --sensor-rate 1000 --other-rate 5000
 	$(VCAN_PY) bench/load_vcan.py --estimator kalman --sensor-rate 1000 --other-rate 5000
 	$(VCAN_PY) bench/profile_vcan.py --estimator kalman --sensor-rate 500 --other-rate 2500
+	$(VCAN_PY) bench/profile_vcan.py --gc
 	$(VCAN_PY) bench/backlog_read.py
 	$(VCAN_PY) bench/idle_profile.py
 	$(VCAN_PY) bench/idle_profile.py --loop-keepalives

@@ -1,7 +1,7 @@
 """Where ``rtrate run`` spends its CPU per sensor frame, under load on vcan (cProfile).
 
     tools/vcan-vm --timeout 1200 -- /work/main/.venv/bin/python bench/profile_vcan.py
-        [--estimator kalman] [--sensor-rate 500] [--other-rate 2500] [--duration 10]
+        [--estimator kalman] [--sensor-rate 500] [--other-rate 2500] [--duration 10] [--gc]
 
 The daemon runs as ``rtrate run`` with cProfile (on CPU time) switched on once its service has started
 (the start-up -- imports, DBC, CRC tables -- is not what a frame costs) while canplayer
@@ -10,11 +10,18 @@ function is summed into the steps of a frame's way through the daemon and divide
 sensor frames it received. cProfile's hooks slow every call, so the figures are larger than
 without it; their shares are what this is for (bench/README.md, "Profile of the live
 daemon").
+
+``--gc`` measures the garbage collector's pauses instead, without cProfile, twice on the
+same feed: as ``rtrate run`` ships (the heap frozen after start-up, ``gc.freeze``) and
+with the freeze left out. ``gc.callbacks`` time each collection from the service's start
+to its stop; printed per generation: collections, their total and longest pause, and the
+share of the process's CPU time during the run.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pstats
 import sys
@@ -101,6 +108,50 @@ sys.exit(main(sys.argv[2:]))
 """
 
 
+# ``python -c`` program: rtrate's CLI with each collection timed from Service.start to its
+# stop (argv: the JSON file, "freeze" or "thaw", then rtrate's arguments); "thaw" leaves
+# out the CLI's gc.freeze of the start-up heap
+_GC_TIMED_RTRATE = """
+import atexit, gc, json, sys, time
+from rtrate.daemon import cli, service
+pauses = {0: [], 1: [], 2: []}
+began = [0.0, 0.0]
+def timed(phase, info):
+    if phase == "start":
+        began[0] = time.perf_counter()
+    elif began[1]:
+        pauses[info["generation"]].append(time.perf_counter() - began[0])
+gc.callbacks.append(timed)
+if sys.argv[2] == "thaw":
+    cli._freeze_heap = lambda: None
+start, stop = service.Service.start, service.Service.stop
+def timed_start(self):
+    start(self)
+    began[1] = time.process_time()
+def timed_stop(self, *args, **kwargs):
+    if began[1] and "cpu" not in pauses:
+        pauses["cpu"] = time.process_time() - began[1]
+        began[1] = 0.0
+    return stop(self, *args, **kwargs)
+service.Service.start, service.Service.stop = timed_start, timed_stop
+path = sys.argv[1]
+atexit.register(lambda: open(path, "w").write(json.dumps(pauses)))
+from rtrate.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def gc_report(label: str, pauses: dict[str, float | list[float]]) -> None:
+    """One table row per generation of a run's collections (``pauses``: _GC_TIMED_RTRATE's)."""
+    cpu = float(pauses.get("cpu", 0.0))  # type: ignore[arg-type]
+    for gen in ("0", "1", "2"):
+        times = sorted(pauses.get(gen, []))  # type: ignore[arg-type]
+        total = sum(times)
+        print(f"| {label} | {gen} | {len(times)} | {total * 1e3:.1f} | "
+              f"{(times[-1] * 1e3 if times else 0.0):.2f} | "
+              f"{(total / cpu * 100 if cpu else 0.0):.2f} % |")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--estimator", choices=("isothermal", "kalman"), default="kalman")
@@ -110,6 +161,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--channel", default=os.environ.get("RTRATE_VCAN_IFACE") or "vcan0")
     parser.add_argument("--config", type=Path, default=BUNDLED_CONFIG)
     parser.add_argument("--top", type=int, default=15, help="also print the N costliest functions")
+    parser.add_argument("--gc", action="store_true",
+                        help="time the garbage collector's pauses, with and without gc.freeze")
     args = parser.parse_args(argv)
 
     from rtrate.config.model import load_config
@@ -123,17 +176,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         log = tmp / "feed.log"
         feed_log(log, args.duration, args.sensor_rate, args.other_rate,
                  load_config(config).rate_coefficient_per_pa_s())
+
+        def played(command: list[str]) -> dict[str, int | str]:
+            daemon = DaemonProcess(config, args.channel, command=command)
+            try:
+                time.sleep(1.0)
+                player = canplayer(log, args.channel)
+                player.communicate(timeout=120 + 4 * args.duration)
+                time.sleep(0.5)
+            finally:
+                daemon.stop()
+            return daemon.figures() or {}
+
+        if args.gc:
+            print(f"{args.estimator}, PI and PD at {args.sensor_rate:g} Hz + {args.other_rate:g} "
+                  f"other frames/s for {args.duration:g} s: garbage collections from the "
+                  f"service's start to its stop\n\n| heap | generation | collections | total "
+                  f"ms | longest ms | of the CPU time |\n|---|---|---|---|---|---|")
+            for mode, label in (("freeze", "frozen after start-up (as shipped)"),
+                                ("thaw", "not frozen")):
+                out = tmp / f"gc-{mode}.json"
+                played([sys.executable, "-c", _GC_TIMED_RTRATE, str(out), mode])
+                gc_report(label, json.loads(out.read_text()))
+            return 0
         prof = tmp / "daemon.prof"
-        daemon = DaemonProcess(config, args.channel, command=[
-            sys.executable, "-c", _PROFILED_RTRATE, str(prof)])
-        try:
-            time.sleep(1.0)
-            player = canplayer(log, args.channel)
-            player.communicate(timeout=120 + 4 * args.duration)
-            time.sleep(0.5)
-        finally:
-            daemon.stop()
-        figures = daemon.figures() or {}
+        figures = played([sys.executable, "-c", _PROFILED_RTRATE, str(prof)])
         stats = pstats.Stats(str(prof))
     received = int(figures.get("rx", 0))
     print(f"{args.estimator}, PI and PD at {args.sensor_rate:g} Hz + {args.other_rate:g} other "
