@@ -15,7 +15,7 @@ daemon").
 same feed: as ``rtrate run`` ships (the heap frozen after start-up, ``gc.freeze``) and
 with the freeze left out. ``gc.callbacks`` time each collection from the service's start
 to its stop; printed per generation: collections, their total and longest pause, and the
-share of the process's CPU time during the run.
+sum against the process's CPU time over the same stretch.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
@@ -141,11 +142,13 @@ sys.exit(main(sys.argv[3:]))
 """
 
 
-def gc_report(label: str, pauses: dict[str, float | list[float]]) -> None:
-    """One table row per generation of a run's collections (``pauses``: _GC_TIMED_RTRATE's)."""
-    cpu = float(pauses.get("cpu", 0.0))  # type: ignore[arg-type]
+def gc_report(label: str, pauses: dict[str, Any]) -> None:
+    """One table row per generation of a run's collections (``pauses``: _GC_TIMED_RTRATE's
+    JSON: the pauses in wall-clock seconds per generation, and "cpu", the process's CPU
+    seconds over the same stretch)."""
+    cpu = float(pauses.get("cpu", 0.0))
     for gen in ("0", "1", "2"):
-        times = sorted(pauses.get(gen, []))  # type: ignore[arg-type]
+        times = sorted(pauses.get(gen, []))
         total = sum(times)
         print(f"| {label} | {gen} | {len(times)} | {total * 1e3:.1f} | "
               f"{(times[-1] * 1e3 if times else 0.0):.2f} | "
@@ -191,8 +194,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.gc:
             print(f"{args.estimator}, PI and PD at {args.sensor_rate:g} Hz + {args.other_rate:g} "
                   f"other frames/s for {args.duration:g} s: garbage collections from the "
-                  f"service's start to its stop\n\n| heap | generation | collections | total "
-                  f"ms | longest ms | of the CPU time |\n|---|---|---|---|---|---|")
+                  f"service's start to its stop (pauses in wall-clock time, their sum against the "
+                  f"process's CPU time)\n\n| heap | generation | collections | total ms | "
+                  f"longest ms | total / CPU time |\n|---|---|---|---|---|---|")
             for mode, label in (("freeze", "frozen after start-up (as shipped)"),
                                 ("thaw", "not frozen")):
                 out = tmp / f"gc-{mode}.json"

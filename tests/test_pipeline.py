@@ -190,13 +190,14 @@ def test_a_frame_without_a_finite_timestamp_is_dropped_and_counted() -> None:
 
 
 def test_a_pipeline_that_carries_on_goes_on_with_the_totals_inputs_and_unreported_sticky_bits() -> None:
-    # the daemon's reload, between two frames of one stream: the new pipeline's totals start
-    # from the old one's; a TX drop and a bus reopen that the old one's DIAG had not reported
-    # yet are in the new first page 0; the PI sample held before the reload pairs the first
-    # PD sample after it, and a PI frame lost right across it is counted lost
+    # the daemon's reload, between two frames of one stream (the new pipeline is not
+    # started: its clock goes on): the new pipeline's totals start from the old one's; a TX
+    # drop and a bus reopen that the old one's DIAG had not reported yet are in the next
+    # page 0; the PI sample held before the reload pairs the first PD sample after it, and
+    # a PI frame lost right across it is counted lost
     from rtrate.values import HEALTH_BUS_REOPENED, HEALTH_TX_DROPS
 
-    frames = stream(0.1, lambda t: 200.0, lambda t: 1.0)
+    frames = stream(0.15, lambda t: 200.0, lambda t: 1.0)
     first = [f for f in frames if f.timestamp_s < T0 + 0.0495]  # to PI 49 ms and PD 49.4 ms
     second = [f for f in frames if f.timestamp_s >= T0 + 0.0495]
     assert second[0].arbitration_id == 0x0CFF5080 and second[1].arbitration_id == 0x0CFF5181
@@ -210,9 +211,9 @@ def test_a_pipeline_that_carries_on_goes_on_with_the_totals_inputs_and_unreporte
     new = Pipeline(CONFIG)
     new.carry_on(old)
     assert new.counters == before and new.outputs_by_status == statuses
-    out = new.start(T0 + 0.0495)
     # the PI frame of 50 ms is lost: the PD sample of 50.4 ms pairs with the one of 49 ms,
     # held from before the reload, and the PI frame of 51 ms shows the counter gap
+    out: list[CanFrame] = []
     for frame in second[1:]:
         out += new.process(frame)
     after = new.counters
@@ -225,26 +226,50 @@ def test_a_pipeline_that_carries_on_goes_on_with_the_totals_inputs_and_unreporte
             snap.tx_dropped, snap.bus_reopens, snap.rx_overflow, snap.rx_shed, snap.tx_late) == (
         after.accepted, after.rejected, after.lost_frames, after.bus_errors, after.tx_dropped,
         after.bus_reopens, after.rx_overflow, after.rx_shed, after.tx_late)
-    pages = [DIAG.decode(f.data, decode_choices=False) for f in out if f.arbitration_id == DIAG_ID]
-    assert [p["DIAG_Page"] for p in pages] == [0, 1]
-    assert pages[0]["DIAG_Health"] & (HEALTH_TX_DROPS | HEALTH_BUS_REOPENED) == (
-        HEALTH_TX_DROPS | HEALTH_BUS_REOPENED)
-    assert pages[1]["DIAG_RxSensorFrames"] > before.accepted
-    assert pages[1]["DIAG_LostFrames"] == 1
+    # the old cycle's pages 2 to 4 at 60, 80, 100 ms (its page-0 snapshot), then a new cycle
+    diag = [(round(f.timestamp_s - T0, 4), DIAG.decode(f.data, decode_choices=False))
+            for f in out if f.arbitration_id == DIAG_ID]
+    assert [(t, p["DIAG_Page"]) for t, p in diag] == [(0.06, 2), (0.08, 3), (0.1, 4), (0.12, 0),
+                                                       (0.14, 1)]
+    bits = HEALTH_TX_DROPS | HEALTH_BUS_REOPENED
+    assert diag[3][1]["DIAG_Health"] & bits == bits
+    assert diag[4][1]["DIAG_RxSensorFrames"] > before.accepted
+    assert diag[4][1]["DIAG_LostFrames"] == 1
 
 
-def test_a_pipeline_that_carries_on_from_another_input_message_checks_its_counter_afresh() -> None:
-    # PI on another identifier after the reload: its first frame is accepted whatever its
-    # counter, and no PI sample of the old message pairs the first PD sample
+def test_a_pipeline_that_carries_on_checks_an_input_that_decodes_otherwise_afresh() -> None:
+    # PI's sensor range changed at the reload: its next frame is accepted whatever its
+    # counter (no frame counted lost across the gap), and the PI sample held before the
+    # reload pairs nothing after it; PD, unchanged, goes on
     frames = stream(0.1, lambda t: 200.0, lambda t: 1.0)
-    old, _ = run([f for f in frames if f.timestamp_s < T0 + 0.05])
-    moved = replace(CONFIG, can=replace(CONFIG.can, p_i=replace(CONFIG.can.p_i, data_id=0x1235)))
-    new = Pipeline(moved)
+    old, _ = run([f for f in frames if f.timestamp_s < T0 + 0.0495])
+    wider = replace(CONFIG, device=replace(CONFIG.device, pi_max_pa=CONFIG.device.pi_max_pa * 1.1))
+    new = Pipeline(wider)
     new.carry_on(old)
-    new.start(T0 + 0.05)
-    pd = next(f for f in frames if f.timestamp_s >= T0 + 0.05 and f.arbitration_id == 0x0CFF5181)
-    new.process(pd)
-    assert new.counters.unpaired == 1 and new.counters.lost_frames == 0
+    second = [f for f in frames if f.timestamp_s >= T0 + 0.0495]
+    for frame in second[1:6]:  # (the PI frame of 50 ms lost) PD 50.4, PI 51, PD 51.4, ...
+        new.process(frame)
+    after = new.counters
+    assert after.unpaired == 1 and after.lost_frames == 0 and after.rejected == 0
+
+
+def test_a_reload_that_restarts_the_output_clock_starts_the_inputs_afresh() -> None:
+    # a reload with another timing section during an input outage (100 to 108.5 ms, longer
+    # than the stale timeout): the new clock never saw the inputs go stale, so their state
+    # does not go on either; after the outage the counters are checked afresh, as by one
+    # pipeline that reset them when the inputs went stale
+    frames = stream(0.15, lambda t: 200.0, lambda t: 1.0, skip=lambda t: 0.1 <= t < 0.1085)
+    one, _ = run(frames)
+    k = next(i for i, f in enumerate(frames) if f.timestamp_s >= T0 + 0.1)
+    old, _ = run(frames[:k])
+    other = replace(CONFIG, timing=replace(CONFIG.timing, shed_after_s=0.2))
+    new = Pipeline(other)
+    new.carry_on(old)
+    new.start(T0 + 0.1)  # (what the daemon does when the clock did not go on)
+    for frame in frames[k:]:
+        new.process(frame)
+    assert (new.counters.rejected, new.counters.lost_frames) == (
+        one.counters.rejected, one.counters.lost_frames) == (0, 0)
 
 
 @pytest.mark.parametrize("kind", ["isothermal", "kalman"])
@@ -264,3 +289,15 @@ def test_a_pipeline_that_carries_on_with_the_same_config_sends_what_one_pipeline
         for frame in frames[k:]:
             out += new.process(frame)
         assert out == whole, cut_s
+
+
+def test_a_reload_to_another_estimator_does_not_report_the_old_ones_figures() -> None:
+    # kalman -> isothermal, the timing unchanged (the output clock goes on): until the new
+    # estimator's first estimate, RTRATE_DIAG reports none, not the Kalman filter's h_i·S_i
+    kalman = replace(CONFIG, estimator=replace(CONFIG.estimator, kind="kalman"))
+    old, _ = run(stream(0.05, lambda t: 200.0, lambda t: 1.0), kalman)
+    assert old.last_estimate is not None and old.last_estimate.heat_transfer_w_k > 0.0
+    new = Pipeline(CONFIG)
+    assert not new.carry_on(old) and new.clock.started
+    snap = new._diag_snapshot(False, True)
+    assert new.last_estimate is None and snap.heat_transfer_w_k == 0.0 and snap.estimator_kind == 0

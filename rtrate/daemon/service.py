@@ -523,7 +523,7 @@ class Service:
                                   f"too often within a minute; last error: {err!r}") from err
             self._abandon_job()  # its keep-alives were the failed pipeline's
             fresh = Pipeline(self.config)
-            fresh.carry_on(self.pipeline, estimator=False)  # (the alive counters go on)
+            fresh.carry_on(self.pipeline, estimator=False)  # (alive counters, totals, sticky bits)
             self.pipeline = fresh
             now = self.clock.time()
             self._ref_t = now

@@ -12,7 +12,7 @@ from rtrate.values import RateStatus
 
 @dataclass(slots=True)
 class DaemonStats:
-    """Totals since start (they survive reloads, unlike the pipeline's DIAG counters)."""
+    """The daemon's own totals since start (a reload keeps them, as it keeps the pipeline's)."""
 
     rx_frames: int = 0
     tx_frames: int = 0

@@ -174,36 +174,27 @@ class Pipeline:
 
     def carry_on(self, previous: Pipeline, *, estimator: bool = True) -> bool:
         """Go on from ``previous``, the daemon's pipeline before a reload (before this one
-        processes anything); True if its estimator was kept (never without ``estimator``:
-        the rebuild after a pipeline failure, whose output clock starts anew too).
+        processes anything); True if its estimator was kept.
 
-        Where the timing section is the same, the output goes on where it was: its clock
-        (the next keep-alive and RTRATE_DIAG page fall due as they would have, so the
-        caller does not :meth:`start` this pipeline), its last estimate and status, and the
-        running DIAG cycle's snapshot; an EBS then sees no INITIALISING frame at a reload.
+        Always (:meth:`_carry_counts`): each output message with the same identifier keeps
+        its alive counter running, so the receiver's E2E check sees no jump; the totals
+        (:attr:`counters`, the RTRATE_DIAG counts, the frames per status) go on from
+        ``previous``'s, and the sticky health bits it had not yet reported go into the next
+        DIAG cycle. Without ``estimator`` (the rebuild after a pipeline failure, which the
+        caller then starts) that is all.
 
-        Each output message with the same identifier keeps its alive counter running, so the
-        receiver's E2E check sees no jump at a reload. Where the config's estimator, device,
-        gas, ambient and timing sections are the same, and a TI_SENSOR input is configured in
-        both or in neither, ``previous``'s estimator goes on with its state: a Kalman filter
-        stays warm and keeps its calibration (h_i·S_i, the p_d offset) instead of starting
-        cold at INITIALISING; the time the reload took is a gap it bridges, or a reset as
-        after any outage longer than its ``max_gap_s``. The totals (:attr:`counters`, the
-        RTRATE_DIAG counts, the frames per status) go on from ``previous``'s, and the sticky
-        health bits it had not yet reported are reported by the next DIAG cycle. Each input
-        that decodes as before keeps its alive-counter check going (a frame lost across the
-        reload is counted), and the PI and temperature samples ``previous`` held are held
-        on (the first PD sample after the reload pairs with the PI sample before it).
+        Where the config's estimator, device, gas, ambient and timing sections are the same,
+        and a TI_SENSOR input is configured in both or in neither, ``previous``'s estimator
+        goes on with its state: a Kalman filter stays warm and keeps its calibration (h_i·S_i,
+        the p_d offset) instead of starting cold at INITIALISING; the time the reload took
+        is a gap it bridges, or a reset as after any outage longer than its ``max_gap_s``.
+
+        Where the timing section and the bus (interface, channel) are the same, the output
+        goes on where it was (:meth:`_carry_output`): the caller then does not :meth:`start`
+        this pipeline, and an EBS sees no INITIALISING frame at a reload that kept the
+        estimator.
         """
-        inputs = self.decoder.carry_on(previous.decoder)
-        self.pairer.carry_on(previous.pairer, p_i=_P_I in inputs, theta=_THETA_I in inputs)
-        self._carried = previous.counters
-        self._status_counts = [a + b for a, b in zip(self._status_counts, previous._status_counts)]
-        self._sticky_bits |= previous._sticky_bits
-        if (self._rate_id, self._rate_ext) == (previous._rate_id, previous._rate_ext):
-            self.rate_encoder.continue_counter(previous.rate_encoder)
-        if (self._diag_id, self._diag_ext) == (previous._diag_id, previous._diag_ext):
-            self.diag_encoder.continue_counter(previous.diag_encoder)
+        self._carry_counts(previous)
         new, old = self.config, previous.config
         same = estimator and (
             (new.estimator, new.device, new.gas, new.ambient, new.timing)
@@ -211,11 +202,36 @@ class Pipeline:
             and (new.can.theta_i is None) == (old.can.theta_i is None))
         if same:
             self._use(previous.estimator)
-        if estimator and new.timing == old.timing:
-            self.clock.carry_on(previous.clock)
-            self._pair_values, self._estimate_values = previous._pair_values, previous._estimate_values
-            self._last_status, self._diag_cycle = previous._last_status, previous._diag_cycle
+        if (estimator and new.timing == old.timing
+                and (new.can.interface, new.can.channel) == (old.can.interface, old.can.channel)):
+            self._carry_output(previous, same)
         return same
+
+    def _carry_counts(self, previous: Pipeline) -> None:
+        """The alive counters of the unchanged output messages, the totals, the sticky bits."""
+        if (self._rate_id, self._rate_ext) == (previous._rate_id, previous._rate_ext):
+            self.rate_encoder.continue_counter(previous.rate_encoder)
+        if (self._diag_id, self._diag_ext) == (previous._diag_id, previous._diag_ext):
+            self.diag_encoder.continue_counter(previous.diag_encoder)
+        self._carried = previous.counters
+        self._status_counts = [a + b for a, b in zip(self._status_counts, previous._status_counts)]
+        self._sticky_bits |= previous._sticky_bits
+
+    def _carry_output(self, previous: Pipeline, estimator_kept: bool) -> None:
+        """Go on with ``previous``'s output clock (the next keep-alive and RTRATE_DIAG page
+        fall due as they would have), its last status and running DIAG cycle, its last
+        estimate if the estimator is kept, and the state of each input that decodes as
+        before: its alive-counter check (a frame lost across the reload is counted) and the
+        sample held for pairing (the first PD sample after the reload pairs with the PI
+        sample before it). The inputs go on only with the clock, which says when they went
+        stale (and resets them then)."""
+        self.clock.carry_on(previous.clock)
+        self._last_status, self._diag_cycle = previous._last_status, previous._diag_cycle
+        if estimator_kept:
+            self._pair_values, self._estimate_values = previous._pair_values, previous._estimate_values
+        inputs = self.decoder.carry_on(previous.decoder)
+        self.pairer.carry_on(previous.pairer, theta=_THETA_I in inputs,
+                             p_i=_P_I in inputs and self._min_p_i_pa == previous._min_p_i_pa)
 
     # -- frames -----------------------------------------------------------------------
     def process(self, frame: CanFrame) -> list[CanFrame]:
