@@ -293,7 +293,8 @@ def test_a_pipeline_that_carries_on_with_the_same_config_sends_what_one_pipeline
 
 def test_a_reload_to_another_estimator_does_not_report_the_old_ones_figures() -> None:
     # kalman -> isothermal, the timing unchanged (the output clock goes on): until the new
-    # estimator's first estimate, RTRATE_DIAG reports none, not the Kalman filter's h_i·S_i
+    # estimator's first estimate, a new DIAG snapshot reports none, not the Kalman filter's
+    # h_i·S_i (the running cycle's pages still report the snapshot its page 0 took)
     kalman = replace(CONFIG, estimator=replace(CONFIG.estimator, kind="kalman"))
     old, _ = run(stream(0.05, lambda t: 200.0, lambda t: 1.0), kalman)
     assert old.last_estimate is not None and old.last_estimate.heat_transfer_w_k > 0.0
@@ -301,3 +302,23 @@ def test_a_reload_to_another_estimator_does_not_report_the_old_ones_figures() ->
     assert not new.carry_on(old) and new.clock.started
     snap = new._diag_snapshot(False, True)
     assert new.last_estimate is None and snap.heat_transfer_w_k == 0.0 and snap.estimator_kind == 0
+
+
+def test_a_reload_keeps_the_output_clock_and_status_only_on_the_same_bus_and_min_p_i() -> None:
+    # the same config on another channel: the clock starts anew (the caller starts it);
+    # the same one with a higher min_p_i_pa: the clock and the last status go on, but the PI
+    # sample held under the old threshold pairs nothing
+    frames = stream(0.06, lambda t: 200.0, lambda t: 1.0)
+    first = [f for f in frames if f.timestamp_s < T0 + 0.0495]
+    old, _ = run(first)
+    moved = Pipeline(replace(CONFIG, can=replace(CONFIG.can, channel="can9")))
+    assert moved.carry_on(old) and not moved.clock.started
+    iso = CONFIG.estimator.isothermal
+    stricter = replace(CONFIG, estimator=replace(CONFIG.estimator,
+                                                 isothermal=replace(iso, min_p_i_pa=iso.min_p_i_pa + 1.0)))
+    new = Pipeline(stricter)
+    new.carry_on(old)
+    assert new.clock.started and new.last_status is old.last_status is RateStatus.VALID
+    pd = next(f for f in frames if f.timestamp_s >= T0 + 0.0495 and f.arbitration_id == 0x0CFF5181)
+    new.process(pd)
+    assert new.counters.unpaired == 1

@@ -226,7 +226,9 @@ class Pipeline:
         sample before it). The inputs go on only with the clock, which says when they went
         stale (and resets them then)."""
         self.clock.carry_on(previous.clock)
-        self._last_status, self._diag_cycle = previous._last_status, previous._diag_cycle
+        self._last_status = previous._last_status
+        if (self._diag_id, self._diag_ext) == (previous._diag_id, previous._diag_ext):
+            self._diag_cycle = previous._diag_cycle  # (else the next page takes a snapshot)
         if estimator_kept:
             self._pair_values, self._estimate_values = previous._pair_values, previous._estimate_values
         inputs = self.decoder.carry_on(previous.decoder)
