@@ -15,6 +15,7 @@ import os
 import shutil
 import socket
 import subprocess
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -117,10 +118,26 @@ def _vcan_required() -> bool:
     return os.environ.get(REQUIRE_ENV, "") not in ("", "0")
 
 
+SO_TIMESTAMPNS = 35  # asm-generic/socket.h (Python's socket module does not name it)
+
+
 @pytest.fixture(scope="session")
-def vcan_channel() -> str:
+def vcan_channel() -> Iterator[str]:
     """Name of an up vcan interface; skips (or fails under RTRATE_VCAN_REQUIRE=1)
-    when the kernel has no CAN or the interface cannot be used."""
+    when the kernel has no CAN or the interface cannot be used.
+
+    For the session it also holds a socket with receive timestamps on. Linux stamps
+    received frames only while some socket wants stamps, and switches that on in a
+    deferred work item when the first such socket asks (net_enable_timestamp); a frame
+    received before the work ran is stamped when it is read ("race occurred between
+    timestamp enabling and packet receiving", net/socket.c). Tests that open all their
+    sockets afresh, one after another, would each start in that window: in the VM, 12 of
+    30 frames sent right after a fresh socket asked for stamps carried the time they were
+    read 200 ms later, none of 30 with such a socket held open (2026-12-18), and a kernel
+    job's test once saw its first frame stamped 1 s late beside a CPU hog. A daemon on a
+    gateway holds its socket open, so only its very first frames could meet the window;
+    this keeps the tests where the daemon is, not at a switch-on each time.
+    """
     name = vcan_iface_name()
     reason = vcan_unavailable_reason(name)
     if reason is not None:
@@ -128,7 +145,10 @@ def vcan_channel() -> str:
         if _vcan_required():
             pytest.fail(f"{REQUIRE_ENV} is set but vcan is unusable: {message}", pytrace=False)
         pytest.skip(message)
-    return name
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stamps_on:
+        stamps_on.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        time.sleep(0.05)  # (the deferred switch-on: let it run before the first test)
+        yield name
 
 
 @pytest.fixture
