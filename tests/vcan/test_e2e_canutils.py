@@ -451,10 +451,35 @@ def _last_diag(frames: list[Frame], db: Any, page: int) -> dict[str, Any]:
     return db.decode_message(DIAG_ID, pages[-1].data, decode_choices=False)
 
 
-class _Overtaken(Exception):
+class _Rerun(Exception):
+    """A run whose bus did not behave as the comparison needs it to: play again."""
+
+
+class _Overtaken(_Rerun):
     """The daemon counted frames the kernel queued after a tick had sent a periodic frame
     due after their stamps (rtrate.daemon.service, the tick rule): replay, which has only
     the stamps, cannot reproduce what it sent from there."""
+
+
+class _Reordered(_Rerun):
+    """The bus delivered canplayer's sensor frames in another order than it played them,
+    to candump and to the daemon alike (seen twice beside two CPU hogs, as DIAG_LostFrames
+    2 and one counter_jump: one swapped pair of one message). Live still equals replay of
+    what was received; but the counts this test expects of the log as played (no frame
+    lost, one estimate per paired PD frame) do not hold for that order."""
+
+
+def _order_difference(played: list[Frame], received: list[Frame]) -> str | None:
+    """Where ``received`` (all of ``played``'s frames) first parts from ``played``'s order:
+    the received frames around it with their times from the first and alive counters."""
+    i = next((k for k, (a, b) in enumerate(zip(played, received)) if a.key != b.key), None)
+    if i is None:
+        return None
+    near = [(round(f.t - received[0].t, 6), f"{f.can_id:08X}", f.data[6] & 0x0F)
+            for f in received[max(0, i - 2):i + 3]]
+    moved = next((k for k in range(i + 1, len(played)) if played[k].key == received[i].key), -1)
+    return (f"received frame {i} is played frame {moved}; received around it (s after the "
+            f"first, id, alive counter): {near}")
 
 
 # runs of the live == replay tests: one more each time the daemon says the kernel queued a
@@ -472,11 +497,11 @@ def _live_runs(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood:
         try:
             _live_run(sensor_log, iface, run_dir, with_flood=with_flood)
             return
-        except _Overtaken as err:
+        except _Rerun as err:
             reasons.append(str(err))
             print(f"\nrun {attempt}: {err}")
-    pytest.fail(f"in each of {LIVE_ATTEMPTS} runs the kernel queued frames behind a tick, so "
-                f"live could not be compared with replay whole: " + "; ".join(reasons))
+    pytest.fail(f"in each of {LIVE_ATTEMPTS} runs the bus did not carry what the comparison "
+                f"needs: " + "; ".join(reasons))
 
 
 def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: bool) -> None:
@@ -572,6 +597,13 @@ def _live_run(sensor_log: SensorLog, iface: str, tmp_path: Path, *, with_flood: 
     assert tail and tail[-1].can_id == RATE_ID and rate_status(tail[-1].data) == NOT_AVAILABLE
     assert {rate_status(f.data) for f in tail[:-1] if f.can_id == RATE_ID} == {INVALID_INPUT}
     _check_e2e(live, len(withheld))
+
+    # The counts below are those of the log in the order canplayer played it.
+    as_played = [f for f in parse_candump(sensor_log.path)[0] if f.can_id in SENSOR_IDS]
+    reordered = _order_difference(as_played, received)
+    if reordered is not None:
+        raise _Reordered(f"live equals replay of the {len(received)} sensor frames received, "
+                         f"but not in the order played: {reordered}")
 
     # One BRAKE_RATE frame per PD sample (paired with a PI sample within max_skew).
     statuses = Counter(rate_status(f.data) for f in live if f.can_id == RATE_ID)
