@@ -322,3 +322,27 @@ def test_a_reload_keeps_the_output_clock_and_status_only_on_the_same_bus_and_min
     pd = next(f for f in frames if f.timestamp_s >= T0 + 0.0495 and f.arbitration_id == 0x0CFF5181)
     new.process(pd)
     assert new.counters.unpaired == 1
+
+
+@pytest.mark.parametrize("kind", ["isothermal", "kalman"])
+def test_a_pd_frame_stamped_right_after_the_one_before_gives_no_rate_spike(kind: str) -> None:
+    # a sender that stalled and caught up: the PD frame sampled at 30.4 ms is stamped 20 µs
+    # before the next one (31.4 ms), its counter in sequence. dp_b/dt's difference quotient
+    # over 20 µs would multiply Δp_d by 50 (seen in the demo: 12,707 kPa/s published VALID
+    # where 260 were true); it is taken over half the matrix's 1 ms period at least
+    rate_output = {"estimator": replace(CONFIG.estimator, kind=kind, rate_output="dpb_dt")}
+    config = replace(CONFIG, **rate_output)
+    frames = stream(0.06, lambda t: 200.0 + 100.0 * t, lambda t: 1.0 + 50.0 * t)
+    pd = [i for i, f in enumerate(frames) if f.arbitration_id == 0x0CFF5181]
+    k = next(i for i in pd if frames[i].timestamp_s > T0 + 0.030)
+    k_next = next(i for i in pd if i > k)
+    late = frames[k]._replace(timestamp_s=frames[k_next].timestamp_s - 20e-6)
+    bunched = frames[:k] + frames[k + 1:k_next] + [late] + frames[k_next:]
+    _, out = run(bunched, config)
+    rates = {round((t - T0) * 1e6): v["RATE_DpDt"] for t, v in rate_frames(out)
+             if v["RATE_Status"] in (RateStatus.VALID, RateStatus.DEGRADED)}
+    t_late, t_next = (round((f.timestamp_s - T0) * 1e6) for f in (late, frames[k_next]))
+    assert t_next - t_late == 20
+    # from one PD sample to the next the rate moves by some 200-500 kPa/s here (dp_d/dt is
+    # 50 kPa/s); the quotient over 20 µs would add some 2,500
+    assert abs(rates[t_next] - rates[t_late]) < 1000.0, (rates[t_late], rates[t_next])

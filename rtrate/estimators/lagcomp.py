@@ -33,6 +33,12 @@ from __future__ import annotations
 import math
 
 _NOMINAL_DT_S = 0.001
+# The shortest interval a difference quotient Δu/Δt is taken over: half the CAN matrix's
+# 1 ms PD period. Receive stamps bunch when a sender or the gateway's driver catches up
+# (two PD frames sampled 1 ms apart, stamped 20 µs apart: seen in the demo's virtual bus),
+# and Δu/Δt over the stamps' Δt then multiplies Δu by 50. A PD sample is never less than
+# a sampling period after the one before it, whatever its stamp.
+MIN_QUOTIENT_DT_S = 0.0005
 
 
 def lag_weights(beta_per_s: float, dt_s: float) -> tuple[float, float]:
@@ -52,8 +58,10 @@ def lag_compensated_rate(
 ) -> tuple[float, float]:
     """(r_b Pa/s, noise gain (Pa/s)/Pa): dp_b/dt at the end of the interval, see the module doc.
 
-    The noise gain n gives var(r_b) = σ_pd² n².
+    The noise gain n gives var(r_b) = σ_pd² n². An interval shorter than
+    MIN_QUOTIENT_DT_S is taken to be that long (bunched receive stamps).
     """
+    dt_s = max(dt_s, MIN_QUOTIENT_DT_S)
     w, g = lag_weights(beta_per_s, dt_s)
     # du/dt|_k = W Δu/Δt + (1 − W) φ/β
     w_dt = w / dt_s
