@@ -23,6 +23,16 @@ CONFIG = load_config(BUNDLED_CONFIG_PATH)
 K = CONFIG.rate_coefficient_per_pa_s()
 
 
+PI_ID = DB.get_message_by_name("PI_SENSOR").frame_id & 0x1FFFFFFF
+PD_ID = DB.get_message_by_name("PD_SENSOR").frame_id & 0x1FFFFFFF
+
+
+def split_at(frames: list[CanFrame], t_s: float) -> tuple[list[CanFrame], list[CanFrame]]:
+    """``frames`` stamped before T0 + ``t_s``, and the rest (a reload between the two)."""
+    k = next((i for i, f in enumerate(frames) if f.timestamp_s >= T0 + t_s), len(frames))
+    return frames[:k], frames[k:]
+
+
 def run(frames: list[CanFrame], config=CONFIG) -> tuple[Pipeline, list[CanFrame]]:  # type: ignore[no-untyped-def]
     pipeline = Pipeline(config)
     out: list[CanFrame] = []
@@ -198,9 +208,8 @@ def test_a_pipeline_that_carries_on_goes_on_with_the_totals_inputs_and_unreporte
     from rtrate.values import HEALTH_BUS_REOPENED, HEALTH_TX_DROPS
 
     frames = stream(0.15, lambda t: 200.0, lambda t: 1.0)
-    first = [f for f in frames if f.timestamp_s < T0 + 0.0495]  # to PI 49 ms and PD 49.4 ms
-    second = [f for f in frames if f.timestamp_s >= T0 + 0.0495]
-    assert second[0].arbitration_id == 0x0CFF5080 and second[1].arbitration_id == 0x0CFF5181
+    first, second = split_at(frames, 0.0495)  # to PI 49 ms and PD 49.4 ms
+    assert second[0].arbitration_id == PI_ID and second[1].arbitration_id == PD_ID
     old, _ = run(first)
     old.note_tx_dropped(2)
     old.note_bus_reopen()
@@ -242,11 +251,11 @@ def test_a_pipeline_that_carries_on_checks_an_input_that_decodes_otherwise_afres
     # counter (no frame counted lost across the gap), and the PI sample held before the
     # reload pairs nothing after it; PD, unchanged, goes on
     frames = stream(0.1, lambda t: 200.0, lambda t: 1.0)
-    old, _ = run([f for f in frames if f.timestamp_s < T0 + 0.0495])
+    first, second = split_at(frames, 0.0495)
+    old, _ = run(first)
     wider = replace(CONFIG, device=replace(CONFIG.device, pi_max_pa=CONFIG.device.pi_max_pa * 1.1))
     new = Pipeline(wider)
     new.carry_on(old)
-    second = [f for f in frames if f.timestamp_s >= T0 + 0.0495]
     for frame in second[1:6]:  # (the PI frame of 50 ms lost) PD 50.4, PI 51, PD 51.4, ...
         new.process(frame)
     after = new.counters
@@ -260,13 +269,13 @@ def test_a_reload_that_restarts_the_output_clock_starts_the_inputs_afresh() -> N
     # pipeline that reset them when the inputs went stale
     frames = stream(0.15, lambda t: 200.0, lambda t: 1.0, skip=lambda t: 0.1 <= t < 0.1085)
     one, _ = run(frames)
-    k = next(i for i, f in enumerate(frames) if f.timestamp_s >= T0 + 0.1)
-    old, _ = run(frames[:k])
+    first, second = split_at(frames, 0.1)
+    old, _ = run(first)
     other = replace(CONFIG, timing=replace(CONFIG.timing, shed_after_s=0.2))
     new = Pipeline(other)
     new.carry_on(old)
     new.start(T0 + 0.1)  # (what the daemon does when the clock did not go on)
-    for frame in frames[k:]:
+    for frame in second:
         new.process(frame)
     assert (new.counters.rejected, new.counters.lost_frames) == (
         one.counters.rejected, one.counters.lost_frames) == (0, 0)
@@ -282,11 +291,11 @@ def test_a_pipeline_that_carries_on_with_the_same_config_sends_what_one_pipeline
                     skip=lambda t: 0.03 < t < 0.033 or 0.2 < t < 0.24)
     _, whole = run(frames, config)
     for cut_s in (0.05, 0.125, 0.2):  # (the last in the outage: DIAG page 0 at 0.22 s)
-        k = next(i for i, f in enumerate(frames) if f.timestamp_s >= T0 + cut_s)
-        old, out = run(frames[:k], config)
+        first, second = split_at(frames, cut_s)
+        old, out = run(first, config)
         new = Pipeline(config)
         assert new.carry_on(old)
-        for frame in frames[k:]:
+        for frame in second:
             out += new.process(frame)
         assert out == whole, cut_s
 
@@ -309,7 +318,7 @@ def test_a_reload_keeps_the_output_clock_and_status_only_on_the_same_bus_and_min
     # the same one with a higher min_p_i_pa: the clock and the last status go on, but the PI
     # sample held under the old threshold pairs nothing
     frames = stream(0.06, lambda t: 200.0, lambda t: 1.0)
-    first = [f for f in frames if f.timestamp_s < T0 + 0.0495]
+    first, second = split_at(frames, 0.0495)
     old, _ = run(first)
     moved = Pipeline(replace(CONFIG, can=replace(CONFIG.can, channel="can9")))
     assert moved.carry_on(old) and not moved.clock.started
@@ -319,8 +328,7 @@ def test_a_reload_keeps_the_output_clock_and_status_only_on_the_same_bus_and_min
     new = Pipeline(stricter)
     new.carry_on(old)
     assert new.clock.started and new.last_status is old.last_status is RateStatus.VALID
-    pd = next(f for f in frames if f.timestamp_s >= T0 + 0.0495 and f.arbitration_id == 0x0CFF5181)
-    new.process(pd)
+    new.process(next(f for f in second if f.arbitration_id == PD_ID))
     assert new.counters.unpaired == 1
 
 
@@ -333,7 +341,7 @@ def test_a_pd_frame_stamped_right_after_the_one_before_gives_no_rate_spike(kind:
     rate_output = {"estimator": replace(CONFIG.estimator, kind=kind, rate_output="dpb_dt")}
     config = replace(CONFIG, **rate_output)
     frames = stream(0.06, lambda t: 200.0 + 100.0 * t, lambda t: 1.0 + 50.0 * t)
-    pd = [i for i, f in enumerate(frames) if f.arbitration_id == 0x0CFF5181]
+    pd = [i for i, f in enumerate(frames) if f.arbitration_id == PD_ID]
     k = next(i for i in pd if frames[i].timestamp_s > T0 + 0.030)
     k_next = next(i for i in pd if i > k)
     late = frames[k]._replace(timestamp_s=frames[k_next].timestamp_s - 20e-6)

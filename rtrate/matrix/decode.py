@@ -223,12 +223,13 @@ class SensorDecoder:
 
     def decodes_as(self, other: SensorDecoder) -> bool:
         """Whether ``other`` reads the same frames into the same values with the same checks
-        (message layout, value and counter signals, scaling, E2E, data ID, sensor range)."""
+        (message layout, value and counter signals, E2E, data ID, sensor range; the layout
+        and the value signal fix the scaling)."""
         return (self.quantity is other.quantity and self.layout == other.layout
-                and (self._value.name, self._counter, self._scale, self._offset, self._e2e,
-                     self._data_id, self._sensor_min, self._sensor_max)
-                == (other._value.name, other._counter, other._scale, other._offset, other._e2e,
-                    other._data_id, other._sensor_min, other._sensor_max))
+                and (self._value, self._counter, self._e2e, self._data_id,
+                     self._sensor_min, self._sensor_max)
+                == (other._value, other._counter, other._e2e, other._data_id,
+                    other._sensor_min, other._sensor_max))
 
     def continue_counter(self, previous: SensorDecoder) -> None:
         """Check the next frame's alive counter against the last one ``previous`` accepted
