@@ -206,15 +206,17 @@ def test_sighup_with_each_bad_config_to_a_running_daemon_process(tmp_path: Path)
     assert "Traceback" not in text and "<6>rtrate.daemon: stopped (SIGTERM)" in text
 
 
-@pytest.mark.parametrize("change", [{}, {"container_volume_m3: 4.0e-5": "container_volume_m3: 4.1e-5"},
-                                    {"shed_after_s: 0.1 ": "shed_after_s: 0.2 "}],
-                         ids=["same-estimator", "new-device", "new-timing"])
+@pytest.mark.parametrize("change", [{}, {"shed_after_s: 0.1 ": "shed_after_s: 0.2 "},
+                                    {"container_volume_m3: 4.0e-5": "container_volume_m3: 4.1e-5"},
+                                    {"temperature_stale_s: 0.5": "temperature_stale_s: 0.6"}],
+                         ids=["same-estimator", "daemon-only-key", "new-device", "new-timing"])
 def test_a_reload_keeps_the_alive_counters_and_an_unchanged_estimator_going(
         tmp_path: Path, caplog: pytest.LogCaptureFixture, change: dict[str, str]) -> None:
     # a Kalman filter with valid pairs flowing, then SIGHUP (the reload made on the fake
     # clock at an instant): the EBS's E2E check must see no jump of either message's alive
     # counter; a filter whose config did not change goes on warm, one whose device changed
-    # starts cold (INITIALISING through its warm-up)
+    # starts cold (INITIALISING through its warm-up); shed_after_s, which only the daemon's
+    # loop reads, changes neither the filter nor the output clock
     caplog.set_level(logging.INFO, logger="rtrate")
     channel = unique_channel()
     kalman = {"kind: isothermal": "kind: kalman"}
@@ -227,7 +229,7 @@ def test_a_reload_keeps_the_alive_counters_and_an_unchanged_estimator_going(
     run_until(service, clock, T0 + 0.2)
     service.stop()
     assert set(medium.alive_steps(RATE_ID)) == set(medium.alive_steps(DIAG_ID)) == {1}
-    kept = not change
+    kept = not change or "shed_after_s: 0.1 " in change
     assert (service.pipeline.estimator is estimator) is kept
     assert ("estimator kept" if kept else "estimator started anew") in caplog.text
     statuses = [m.data[4] & 0x0F for t, m in medium.sent if m.arbitration_id == RATE_ID
@@ -237,7 +239,7 @@ def test_a_reload_keeps_the_alive_counters_and_an_unchanged_estimator_going(
     # where the filter goes on; a cold filter's estimates say so through its 10 ms warm-up
     # (a new timing section: a new clock, and its first keep-alive too)
     assert initialising == 0 if kept else initialising >= 8, statuses[:20]
-    clock_kept = "shed_after_s: 0.1 " not in change
+    clock_kept = "temperature_stale_s: 0.5" not in change
     assert ("output clock kept" if clock_kept else "output clock restarted") in caplog.text
     if kept:
         assert set(statuses) <= {int(RateStatus.VALID), int(RateStatus.DEGRADED)}, statuses

@@ -271,7 +271,8 @@ def test_a_reload_that_restarts_the_output_clock_starts_the_inputs_afresh() -> N
     one, _ = run(frames)
     first, second = split_at(frames, 0.1)
     old, _ = run(first)
-    other = replace(CONFIG, timing=replace(CONFIG.timing, shed_after_s=0.2))
+    other = replace(CONFIG, timing=replace(CONFIG.timing,
+                                           temperature_stale_s=2.0 * CONFIG.timing.temperature_stale_s))
     new = Pipeline(other)
     new.carry_on(old)
     new.start(T0 + 0.1)  # (what the daemon does when the clock did not go on)
@@ -298,6 +299,22 @@ def test_a_pipeline_that_carries_on_with_the_same_config_sends_what_one_pipeline
         for frame in second:
             out += new.process(frame)
         assert out == whole, cut_s
+
+
+@pytest.mark.parametrize("kind", ["isothermal", "kalman"])
+def test_a_reload_that_changes_only_the_daemons_shedding_age_goes_on_as_one_pipeline(kind: str) -> None:
+    # shed_after_s is read by the daemon's loop alone: the estimator and the output clock
+    # go on, and the bus carries what one pipeline would have sent
+    config = replace(CONFIG, estimator=replace(CONFIG.estimator, kind=kind))
+    frames = stream(0.1, lambda t: 200.0 + 300.0 * t, lambda t: 1.0 + 2.0 * t)
+    _, whole = run(frames, config)
+    first, second = split_at(frames, 0.05)
+    old, out = run(first, config)
+    new = Pipeline(replace(config, timing=replace(config.timing, shed_after_s=0.5)))
+    assert new.carry_on(old) and new.clock.started and new.estimator is old.estimator
+    for frame in second:
+        out += new.process(frame)
+    assert out == whole
 
 
 def test_a_reload_to_another_estimator_does_not_report_the_old_ones_figures() -> None:

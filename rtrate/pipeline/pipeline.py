@@ -23,7 +23,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, fields, replace
 
-from rtrate.config.model import Config
+from rtrate.config.model import Config, TimingConfig
 from rtrate.estimators import make_estimator
 from rtrate.estimators.base import (
     ESTIMATOR_CODES,
@@ -192,17 +192,19 @@ class Pipeline:
         Where the timing section and the bus (interface, channel) are the same, the output
         goes on where it was (:meth:`_carry_output`): the caller then does not :meth:`start`
         this pipeline, and an EBS sees no INITIALISING frame at a reload that kept the
-        estimator.
+        estimator. (The timing section is compared without ``shed_after_s``, which only
+        the daemon's loop reads.)
         """
         self._carry_counts(previous)
         new, old = self.config, previous.config
-        same = estimator and (
-            (new.estimator, new.device, new.gas, new.ambient, new.timing)
-            == (old.estimator, old.device, old.gas, old.ambient, old.timing)
+        timing = _pipelines_part(new.timing) == _pipelines_part(old.timing)
+        same = estimator and timing and (
+            (new.estimator, new.device, new.gas, new.ambient)
+            == (old.estimator, old.device, old.gas, old.ambient)
             and (new.can.theta_i is None) == (old.can.theta_i is None))
         if same:
             self._use(previous.estimator)
-        if (estimator and new.timing == old.timing
+        if (estimator and timing
                 and (new.can.interface, new.can.channel) == (old.can.interface, old.can.channel)):
             self._carry_output(previous, same)
         return same
@@ -664,3 +666,8 @@ class Pipeline:
 def _fmt(value: float | None, decimals: int) -> str:
     return "" if value is None else f"{value:.{decimals}f}"
 
+
+def _pipelines_part(timing: TimingConfig) -> TimingConfig:
+    """``timing`` without ``shed_after_s``, the one key only the daemon's loop reads (when
+    it skips a backlog): a reload that changes only it keeps the estimator and the clock."""
+    return replace(timing, shed_after_s=0.0)
