@@ -32,7 +32,7 @@ test-systemd: $(STAMP)
 # The live path's real-time goals on real SocketCAN (in the VM where the host has no CAN):
 # rtrate run beside a raw-socket floor facing the same canplayer traffic (CPU per sensor
 # frame, PD frames without an answer, latency, idle CPU), and where its CPU goes (cProfile).
-# Figures only, never a gate; about 6 minutes under emulation.
+# Figures only, never a gate; about 6 minutes under emulation, and 4 more for floor_ladder.py.
 VCAN_PY := tools/vcan-vm --timeout 1200 -- $(abspath $(BIN)/python)
 bench-vcan: $(STAMP)
 	$(VCAN_PY) bench/load_vcan.py --estimator kalman --sensor-rate 500 --other-rate 2500
@@ -44,6 +44,7 @@ bench-vcan: $(STAMP)
 	$(VCAN_PY) bench/idle_profile.py
 	$(VCAN_PY) bench/idle_profile.py --loop-keepalives
 	$(VCAN_PY) bench/pipeline_cost.py
+	$(VCAN_PY) bench/floor_ladder.py
 
 # The live main job: the daemon on python-can's virtual bus fed by a simulated sensor
 # ECU at real pace through one brake cycle, then accuracy against truth and a plot.
