@@ -25,6 +25,7 @@ under emulation one run of a program moves by 20 % or more, hence several rounds
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import statistics
@@ -53,11 +54,11 @@ from tests.support.vcan import (
     vcan_config,
 )
 
-RUNGS = (
-    ("floor", "blocking recvmsg + stamp, one frame sent per PD frame"),
-    ("read", "the daemon's lean read: poll with a timeout, recvmsg, a CanFrame"),
-    ("read + pipeline", "each frame through Pipeline.process, its frames written"),
-    ("rtrate run", "the daemon's loop, deadlines, kernel idle jobs, housekeeping"),
+RUNGS = (  # (name, what it adds, its --rungs key)
+    ("floor", "blocking recvmsg + stamp, one frame sent per PD frame", "floor"),
+    ("read", "the daemon's lean read: poll with a timeout, recvmsg, a CanFrame", "read"),
+    ("read + pipeline", "each frame through Pipeline.process, its frames written", "pipeline"),
+    ("rtrate run", "the daemon's loop, deadlines, kernel idle jobs, housekeeping", "rtrate"),
 )
 
 
@@ -129,6 +130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--other-rate", type=float, default=2500.0)
     parser.add_argument("--duration", type=float, default=12.0)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rungs", default="floor,read,pipeline,rtrate",
+                        help="the rungs to run, comma-separated (ratios need the floor)")
     parser.add_argument("--channel", default=os.environ.get("RTRATE_VCAN_IFACE") or "vcan0")
     parser.add_argument("--rung", help=argparse.SUPPRESS)
     parser.add_argument("--config", type=Path, help=argparse.SUPPRESS)
@@ -139,6 +142,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from rtrate.config.model import load_config
 
+    keys = {key for key in args.rungs.split(",") if key}
+    unknown = keys - {key for _, _, key in RUNGS}
+    if unknown:
+        parser.error(f"--rungs: unknown {', '.join(sorted(unknown))} (expected some of "
+                     f"{', '.join(key for _, _, key in RUNGS)})")
+    rungs = [(name, adds) for name, adds, key in RUNGS if key in keys]
     print(f"floor_ladder on {args.channel}: {machine()}")
     with tempfile.TemporaryDirectory(prefix="rtrate-ladder-") as tmp_dir:
         tmp = Path(tmp_dir)
@@ -156,9 +165,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             "read + pipeline": lambda: _started(_Child("pipeline", args.channel, config)),
             "rtrate run": lambda: _started(DaemonProcess(config, args.channel)),
         }
-        cpu_us: dict[str, list[float]] = {rung: [] for rung, _ in RUNGS}
+        cpu_us: dict[str, list[float]] = {rung: [] for rung, _ in rungs}
         for round_no in range(args.rounds):
-            for rung, _ in RUNGS:
+            for rung, _ in rungs:
                 pid, stop = starters[rung]()
                 try:
                     seconds = played_cpu_s(pid, log, args.channel, timeout_s)
@@ -169,9 +178,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"{rung} {values[-1]:.0f}" for rung, values in cpu_us.items()), flush=True)
     print(f"\n{args.estimator}, PI and PD at {args.sensor_rate:g} Hz + {args.other_rate:g} other "
           f"frames/s for {args.duration:g} s, {args.rounds} rounds: µs of CPU per sensor frame\n")
-    floor = statistics.median(cpu_us["floor"])
+    floor = statistics.median(cpu_us["floor"]) if "floor" in cpu_us else math.nan
     print("| rung | adds | each round | median | × the floor |\n|---|---|---|---|---|")
-    for rung, adds in RUNGS:
+    for rung, adds in rungs:
         values = cpu_us[rung]
         median = statistics.median(values)
         print(f"| {rung} | {adds} | {', '.join(f'{v:.0f}' for v in values)} | {median:.0f} "

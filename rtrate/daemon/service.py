@@ -330,13 +330,13 @@ class Service:
         keepalives, pages = self._jobs
         clock = self.pipeline.clock
         mono = self.clock.monotonic()
-        if self._kernel_running():
+        if keepalives.cycle or pages.cycle:  # (_kernel_running, inline: this runs every step)
             due = min(math.inf if keepalives.cycle else clock.next_keepalive_s,
                       math.inf if pages.cycle else clock.next_diag_s)
             due += self.hold_back_s - self.clock.time()
             wait = min(self._idle_window_s(), due, self._first_steer - mono)
         else:
-            due = self.pipeline.next_due_s() + self.hold_back_s - self.clock.time()
+            due = clock.next_due_s() + self.hold_back_s - self.clock.time()
             if self._watchdog_period is not None:
                 due = min(due, self._next_watchdog - mono)
             wait = min(self.timing.max_wait_s, due, self._next_status - mono)
@@ -344,7 +344,8 @@ class Service:
 
     def _kernel_running(self) -> bool:
         """A kernel job sends idle frames now."""
-        return any(job.cycle for job in self._jobs)
+        keepalives, pages = self._jobs  # (not any() over them: a generator per call, twice a step)
+        return bool(keepalives.cycle or pages.cycle)
 
     def _idle_window_s(self) -> float:
         """The longest wait while kernel jobs send the idle frames: kernel_window_s, at most

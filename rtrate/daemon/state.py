@@ -66,21 +66,20 @@ class Backoff:
         self.initial_s = initial_s
         self.max_s = max_s
         self._next_s = initial_s
+        # the next delay is initial_s (an attribute: the loop reads it at every step)
+        self.at_initial = True
 
     def next_delay(self) -> float:
         """The delay before the next attempt (and grow the one after)."""
         delay = self._next_s
         self._next_s = min(self._next_s * 2.0, self.max_s)
+        self.at_initial = self._next_s == self.initial_s
         return delay
 
     def reset(self) -> None:
         """Back to ``initial_s``."""
         self._next_s = self.initial_s
-
-    @property
-    def at_initial(self) -> bool:
-        """True when the next delay is ``initial_s``."""
-        return self._next_s == self.initial_s
+        self.at_initial = True
 
 
 class LogThrottle:
