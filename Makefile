@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out
 
-.PHONY: test test-vcan test-systemd test-compiled bench-vcan demo demo-offline lint bench compile uncompile clean
+.PHONY: test test-vcan test-systemd test-compiled bench-vcan demo demo-offline lint bench compile uncompile wheel-compiled clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -78,12 +78,20 @@ compile: $(STAMP)
 	$(BIN)/python -m pip install --quiet mypy
 	RTRATE_COMPILE=1 $(BIN)/python setup.py --quiet build_ext --inplace
 
+# The gateway's wheel with the Kalman modules compiled (tools/build-wheel --compiled): for
+# this venv's Python and this machine's architecture, into $(OUT)/wheels.
+wheel-compiled: $(STAMP)
+	$(BIN)/python -m pip install --quiet mypy wheel 'setuptools>=68'
+	tools/build-wheel --compiled $(OUT)/wheels $(abspath $(BIN)/python)
+
 uncompile:
 	rm -f rtrate/estimators/*.so rtrate/estimators/kalman/*.so rtrate/*__mypyc.*.so *__mypyc.*.so
 
 # The compiled build gives what the source gives: a Kalman replay of a simulated log, byte
 # for byte, and the estimator, pipeline and replay tests, with the modules compiled; then
-# back to pure Python (CI runs it after make test).
+# back to pure Python (CI runs it after make test). Then the gateway's compiled wheel
+# (make wheel-compiled), installed apart from the checkout: its modules are the compiled
+# ones and its replay of the same log is the same, byte for byte.
 COMPILED_TESTS := tests/test_kalman.py tests/test_kalman_core.py tests/test_kalman_truth.py \
 	tests/test_pipeline.py tests/test_replay.py tests/test_golden.py tests/test_steady_runs.py
 CMP := $(OUT)/compiled-check
@@ -98,6 +106,12 @@ test-compiled: $(STAMP)
 	status=0; cmp $(CMP)/pure.log $(CMP)/compiled.log && cmp $(CMP)/pure.csv $(CMP)/compiled.csv \
 		&& $(BIN)/python -m pytest -q -p no:cacheprovider $(COMPILED_TESTS) || status=$$?; \
 		$(MAKE) uncompile; exit $$status
+	rm -rf $(CMP)/wheels $(CMP)/site
+	$(MAKE) wheel-compiled OUT=$(CMP)
+	$(BIN)/python -m pip install --quiet --no-deps --target $(CMP)/site $(CMP)/wheels/rtrate-*.whl
+	cd $(CMP) && PYTHONPATH=site $(abspath $(BIN)/python) -c 'import sys, rtrate.estimators.kalman.core as m; sys.exit(None if m.__file__.endswith(".so") and "/site/" in m.__file__ else "not the wheel'"'"'s compiled module: " + m.__file__)'
+	cd $(CMP) && PYTHONPATH=site $(abspath $(BIN)/python) -m rtrate.cli replay abs.log --estimator kalman --output wheel.log --csv wheel.csv --quiet
+	cmp $(CMP)/pure.log $(CMP)/wheel.log && cmp $(CMP)/pure.csv $(CMP)/wheel.csv
 
 clean:
 	rm -rf $(OUT) .pytest_cache .hypothesis
