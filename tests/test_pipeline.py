@@ -371,3 +371,42 @@ def test_a_pd_frame_stamped_right_after_the_one_before_gives_no_rate_spike(kind:
     # from one PD sample to the next the rate moves by some 200-500 kPa/s here (dp_d/dt is
     # 50 kPa/s); the quotient over 20 µs would add some 2,500
     assert abs(rates[t_next] - rates[t_late]) < 1000.0, (rates[t_late], rates[t_next])
+
+
+@pytest.fixture(scope="module")
+def paper_frames() -> list[CanFrame]:
+    from rtrate.sim.scenarios import load_scenario
+    from rtrate.sim.simulation import simulate
+
+    return list(simulate(load_scenario("paper"), seed=1).frames)
+
+
+@pytest.mark.parametrize("kind", ["isothermal", "kalman"])
+def test_a_bunched_pd_stamp_in_a_simulated_drive_moves_the_published_rate_by_a_count_or_two(
+        kind: str, paper_frames: list[CanFrame]) -> None:
+    # the same catch-up as above on the simulator's physics (filling at 0.35 s, holding at
+    # 0.6 s, releasing at 1.2 s): with the quotient's floor (without it the isothermal
+    # rate moves 335 kPa/s at 0.35 s), and the Kalman filter's own steps over the stamps'
+    # 20 µs and 1.98 ms instead of 1 ms each, dp_b/dt stays within a few counts of
+    # RATE_DpDt (1 kPa/s) of what the evenly stamped drive gives, for 300 samples. (In the
+    # first 5 ms after a valve switching, where the rate itself swings by thousands of kPa/s
+    # from one sample to the next, such a stamp moves it by as much: 2,785 kPa/s at 53 ms.)
+    config = replace(CONFIG, estimator=replace(CONFIG.estimator, kind=kind, rate_output="dpb_dt"))
+    frames = paper_frames
+    t0 = frames[0].timestamp_s
+
+    def rates(log: list[CanFrame]) -> list[float]:
+        _, out = run(log, config)
+        return [v["RATE_DpDt"] for _, v in rate_frames(out)]
+
+    even = rates(frames)
+    pd = [i for i, f in enumerate(frames) if f.arbitration_id == PD_ID]
+    for at_s in (0.35, 0.6, 1.2):
+        k = next(i for i in pd if frames[i].timestamp_s > t0 + at_s)
+        k_next = next(i for i in pd if i > k)
+        late = frames[k]._replace(timestamp_s=frames[k_next].timestamp_s - 20e-6)
+        bunched = rates(frames[:k] + frames[k + 1:k_next] + [late] + frames[k_next:])
+        assert len(bunched) == len(even)
+        n = pd.index(k)  # (one BRAKE_RATE frame per PD sample on this drive)
+        moved = max(abs(b - e) for b, e in zip(bunched[n:n + 300], even[n:n + 300]))
+        assert moved <= 5.0, (at_s, moved)
