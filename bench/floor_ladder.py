@@ -29,7 +29,6 @@ import math
 import os
 import signal
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -40,7 +39,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from load_vcan import ECHO_ID, FloorProcess, feed_log
+from load_vcan import ECHO_ID, FloorProcess, ReadyProcess, feed_log
 
 from tests.support.vcan import (
     BUNDLED_CONFIG,
@@ -87,28 +86,6 @@ def run_rung(rung: str, channel: str, config_path: Path) -> None:
         if frame is not None:
             for out in process(frame):
                 write(out)
-
-
-class _Child:
-    """This script as rung 2 or 3, started and ready."""
-
-    def __init__(self, rung: str, channel: str, config_path: Path) -> None:
-        self.proc = subprocess.Popen([sys.executable, __file__, "--rung", rung, "--channel",
-                                      channel, "--config", str(config_path)],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
-        self.pid = self.proc.pid
-        assert self.proc.stdout is not None
-        line = self.proc.stdout.readline()
-        if line.strip() != "ready":
-            self.stop()
-            raise RuntimeError(f"rung {rung!r} did not start: {line!r}")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        self.proc.wait(30)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
 
 
 def played_cpu_s(pid: int, log: Path, channel: str, timeout_s: float) -> float:
@@ -161,8 +138,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         timeout_s = 120.0 + 4.0 * args.duration
         starters: dict[str, Callable[[], tuple[int, Callable[[], object]]]] = {
             "floor": lambda: _started(FloorProcess(args.channel)),
-            "read": lambda: _started(_Child("read", args.channel, config)),
-            "read + pipeline": lambda: _started(_Child("pipeline", args.channel, config)),
+            "read": lambda: _started(_rung_process("read", args.channel, config)),
+            "read + pipeline": lambda: _started(_rung_process("pipeline", args.channel, config)),
             "rtrate run": lambda: _started(DaemonProcess(config, args.channel)),
         }
         cpu_us: dict[str, list[float]] = {rung: [] for rung, _ in rungs}
@@ -188,7 +165,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-def _started(program: FloorProcess | _Child | DaemonProcess) -> tuple[int, Callable[[], object]]:
+def _rung_process(rung: str, channel: str, config_path: Path) -> ReadyProcess:
+    """This script as rung 2 or 3 (``--rung``), started and ready."""
+    return ReadyProcess([__file__, "--rung", rung, "--channel", channel, "--config",
+                         str(config_path)], f"rung {rung!r}")
+
+
+def _started(program: ReadyProcess | DaemonProcess) -> tuple[int, Callable[[], object]]:
     return program.pid, program.stop
 
 

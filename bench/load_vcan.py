@@ -230,18 +230,19 @@ def idle_floor_percent(channel: str, seconds: float) -> float:
     return float(out.split()[-1])
 
 
-class FloorProcess:
-    """This script as the floor (``--floor``), started and ready."""
+class ReadyProcess:
+    """``python ARGS...`` as a subprocess, started once it printed "ready" (else RuntimeError
+    naming ``what``); stopped with SIGTERM."""
 
-    def __init__(self, channel: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, __file__, "--floor", "--channel", channel],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+    def __init__(self, args: Sequence[str], what: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, *args], stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.PIPE, text=True)
         self.pid = self.proc.pid
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline()
         if line.strip() != "ready":
             self.stop()
-            raise RuntimeError(f"the floor did not start: {line!r}")
+            raise RuntimeError(f"{what} did not start: {line!r}")
 
     def stop(self) -> int:
         if self.proc.poll() is None:
@@ -250,6 +251,13 @@ class FloorProcess:
         if self.proc.stdout is not None:
             self.proc.stdout.close()
         return rc
+
+
+class FloorProcess(ReadyProcess):
+    """This script as the floor (``--floor``), started and ready."""
+
+    def __init__(self, channel: str) -> None:
+        super().__init__([__file__, "--floor", "--channel", channel], "the floor")
 
 
 # -- figures -----------------------------------------------------------------------------------
