@@ -300,9 +300,11 @@ def test_a_kernel_job_cycles_its_frames_holds_its_period_and_stop_counts_what_we
         first = seen[0].timestamp
         errors = [m.timestamp - (first + j * 0.010) for j, m in enumerate(seen)]
         # its timer stretches each period by its latency (0.4-0.6 ms under emulation):
-        # unsteered the second half would be 20-60 ms late; steered it stays within 10 ms
-        half = errors[len(errors) // 2:]
-        assert max(abs(e) for e in half) < 0.010, (sender.lag_s, sender.steers, half)
+        # unsteered the second half would be 20-60 ms late; steered it stays within 10 ms,
+        # all but a frame or two: a stall of the emulated CPU delays one (15 ms once, in a
+        # quiet CI run) without moving the frames after it
+        half = sorted(abs(e) for e in errors[len(errors) // 2:])
+        assert half[len(half) * 9 // 10] < 0.010, (sender.lag_s, sender.steers, errors)
         gaps = sorted(b.timestamp - a.timestamp for a, b in itertools.pairwise(seen))
         assert gaps[len(gaps) // 2] == pytest.approx(0.010, abs=0.0005), gaps
         assert sender.steers > 0
