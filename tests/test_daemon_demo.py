@@ -9,9 +9,14 @@ import sys
 from itertools import pairwise
 from pathlib import Path
 
+from rtrate.config.model import BUNDLED_CONFIG_PATH, load_config
+from rtrate.daemon.demo import Recorder, replay_check
 from rtrate.daemon.display import LiveDisplay, Reading, format_reading
+from rtrate.daemon.runtime import Cause
 from rtrate.logs.files import iter_log
-from rtrate.values import RateStatus
+from rtrate.pipeline.pipeline import Pipeline
+from rtrate.values import CanFrame, RateStatus
+from tests.synth import T0, stream
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -73,3 +78,52 @@ def test_a_reading_without_values_shows_dashes_and_the_status_name() -> None:
     text = format_reading(Reading(1.5, None, None, RateStatus.INVALID_INPUT, 10, 5))
     assert "rate      - kPa/s" in text and "p_b       - kPa" in text and "INVALID_INPUT" in text
     assert "VALID" in format_reading(Reading(0.0, -12.0, 101.3, 0, 0, 0))
+
+
+def _recorded(withheld: int | None) -> tuple[Recorder, list[CanFrame]]:
+    """What the demo's tap records of a daemon that kept up, except that it withheld its
+    ``withheld``-th BRAKE_RATE frame as late (counted, as Service._emit counts it); and
+    the plain pipeline's output over the same frames."""
+    config = load_config(BUNDLED_CONFIG_PATH)
+    frames = stream(0.3, lambda t: 200.0 + 100.0 * t, lambda t: 1.0 + 2.0 * t)
+    recorder, live, plain = Recorder(), Pipeline(config), Pipeline(config)
+    expected = plain.start(T0)
+    recorder.outputs += [(frame, True, Cause.START) for frame in live.start(T0)]
+    rates = 0
+    for frame in frames:
+        recorder.received.append(frame)
+        expected += plain.process(frame)
+        for out in live.process(frame):
+            sent = True
+            if out.arbitration_id == live.rate_frame_id:
+                rates += 1
+                if rates == withheld:
+                    sent = False
+                    live.note_tx_late()
+            recorder.outputs.append((out, sent, Cause.FRAME))
+    return recorder, expected
+
+
+def test_the_demos_check_compares_every_brake_rate_frame_and_the_diag_pages_up_to_a_withheld_one() -> None:
+    # a loaded machine: the daemon withheld one estimate as late (real time), so the DIAG
+    # pages after it count it and differ from the plain pipeline's; the check still passes,
+    # and still finds a BRAKE_RATE frame that differs after it, or a DIAG page before it
+    config = load_config(BUNDLED_CONFIG_PATH)
+    recorder, expected = _recorded(withheld=40)
+    live = [frame for frame, _, _ in recorder.outputs]
+    unsent = next(i for i, (_, sent, _) in enumerate(recorder.outputs) if not sent)
+    differs = [i for i, (a, b) in enumerate(zip(live, expected)) if a != b]
+    assert differs and min(differs) > unsent  # (the DIAG pages that count the late frame)
+    check = replay_check(config, recorder)
+    assert (check.compared, check.mismatch, check.first_unsent) == (len(expected), None, unsent)
+    rate_id = 0x0CFF6090
+    after = next(i for i in range(unsent + 1, len(live)) if live[i].arbitration_id == rate_id)
+    before = next(i for i in range(unsent) if live[i].arbitration_id != rate_id)
+    for index in (after, before):
+        tampered = Recorder()
+        tampered.received = recorder.received
+        tampered.outputs = list(recorder.outputs)
+        frame, sent, cause = tampered.outputs[index]
+        tampered.outputs[index] = (frame._replace(data=bytes(8)), sent, cause)
+        assert replay_check(config, tampered).mismatch == index
+    assert replay_check(config, _recorded(withheld=None)[0]) == (len(expected), None, None)

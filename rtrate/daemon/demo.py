@@ -27,7 +27,7 @@ from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TextIO
+from typing import NamedTuple, TextIO
 
 import can
 import numpy as np
@@ -161,19 +161,39 @@ def demo_config(path: Path, estimator: str | None = None) -> Config:
                                        bitrate=None, receive_own_messages=False))
 
 
-def replay_check(config: Config, recorder: Recorder) -> tuple[int, int | None]:
-    """(frames compared, index of the first difference or None): live vs the pure pipeline."""
-    live = [frame for frame, _, cause in recorder.outputs if cause is not Cause.STOP]
-    if not live:
-        return 0, None
+class ReplayCheck(NamedTuple):
+    """The daemon's output against the pure pipeline over the frames it received."""
+
+    compared: int  # the pipeline's output frames
+    mismatch: int | None  # index of the first that differs, None when none does
+    first_unsent: int | None  # index of the first the daemon did not send (late, dropped)
+
+
+def replay_check(config: Config, recorder: Recorder) -> ReplayCheck:
+    """Live against the pure pipeline over the received frames, frame by frame.
+
+    Every output is compared, sent or not: a frame withheld as late or dropped is still the
+    pipeline's. From the first one the daemon did not send on, its RTRATE_DIAG pages count
+    that (late, dropped, the sticky TX bit), which a pipeline that sends everything cannot
+    know, so from there a DIAG page must match in time and identifier only; every
+    BRAKE_RATE frame must match byte for byte.
+    """
+    outputs = [(frame, sent) for frame, sent, cause in recorder.outputs if cause is not Cause.STOP]
+    if not outputs:
+        return ReplayCheck(0, None, None)
+    unsent = next((i for i, (_, sent) in enumerate(outputs) if not sent), None)
     pipeline = Pipeline(config)
-    expected = pipeline.start(live[0].timestamp_s)  # the daemon's start, its first output
+    rate_id = pipeline.rate_frame_id
+    expected = pipeline.start(outputs[0][0].timestamp_s)  # the daemon's start, its first output
     for frame in recorder.received:
         expected.extend(pipeline.process(frame))
-    for index, (a, b) in enumerate(zip(live, expected)):
-        if a != b:
-            return len(expected), index
-    return len(expected), None if len(live) >= len(expected) else len(live)
+    for index, ((a, _), b) in enumerate(zip(outputs, expected)):
+        if a == b or (unsent is not None and index > unsent and a.arbitration_id != rate_id
+                      and (a.arbitration_id, a.timestamp_s) == (b.arbitration_id, b.timestamp_s)):
+            continue
+        return ReplayCheck(len(expected), index, unsent)
+    short = None if len(outputs) >= len(expected) else len(outputs)
+    return ReplayCheck(len(expected), short, unsent)
 
 
 def run_demo(options: DemoOptions, out: TextIO) -> int:
@@ -249,13 +269,13 @@ def run_demo(options: DemoOptions, out: TextIO) -> int:
     files = _write_files(d, recorder, to_sim)
     write_truth_csv(sim, d / "truth.csv")
     write_truth_meta(sim, meta_path_for(d / "truth.csv"))
-    compared, mismatch = replay_check(config, recorder)
-    _summary(out, options, service, ecu, recorder, compared, mismatch)
+    check = replay_check(config, recorder)
+    _summary(out, options, service, ecu, recorder, check)
     _evaluate(out, d, options.plot, f"rtrate demo (live): {scenario.name}, seed {options.seed}")
     out.write("  files: " + ", ".join(str(p) for p in files + [d / "truth.csv"]) + "\n")
-    if mismatch is not None:
+    if check.mismatch is not None:
         raise RtrateError(f"live output differs from the pipeline over the received frames at "
-                          f"output frame {mismatch} of {compared}")
+                          f"output frame {check.mismatch} of {check.compared}")
     return 130 if interrupted else 0
 
 
@@ -320,7 +340,7 @@ def _write_files(d: Path, recorder: Recorder, to_sim: Callable[[float], float]) 
 
 
 def _summary(out: TextIO, options: DemoOptions, service: Service, ecu: SensorEcu,
-             recorder: Recorder, compared: int, mismatch: int | None) -> None:
+             recorder: Recorder, check: ReplayCheck) -> None:
     stats = service.stats
     by_status = service.pipeline.outputs_by_status
     statuses = ", ".join(f"{s.name} {by_status[s]}" for s in RateStatus if by_status[s])
@@ -332,8 +352,14 @@ def _summary(out: TextIO, options: DemoOptions, service: Service, ecu: SensorEcu
         p99 = lat[min(len(lat) - 1, int(0.99 * len(lat)))]
         out.write(f"  latency sensor frame -> BRAKE_RATE sent: p50 {statistics.median(lat) * 1e6:.0f} us, "
                   f"p99 {p99 * 1e6:.0f} us ({len(lat)} estimates)\n")
-    verdict = ("identical" if mismatch is None else f"DIFFERENT from output frame {mismatch}")
-    out.write(f"  live vs pipeline over the received frames: {compared} output frames {verdict}\n")
+    verdict = ("identical" if check.mismatch is None
+               else f"DIFFERENT from output frame {check.mismatch}")
+    out.write(f"  live vs pipeline over the received frames: {check.compared} output frames "
+              f"{verdict}\n")
+    if check.first_unsent is not None:
+        out.write(f"    (the daemon did not send {stats.tx_late} late and {stats.tx_dropped} "
+                  f"dropped frames, the first at output frame {check.first_unsent}; the "
+                  f"RTRATE_DIAG pages after it, which count them, compared by time only)\n")
     out.flush()
 
 
