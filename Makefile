@@ -109,7 +109,8 @@ test-compiled: $(STAMP)
 	rm -rf $(CMP)/wheels $(CMP)/site
 	$(MAKE) wheel-compiled OUT=$(CMP)
 	$(BIN)/python -m pip install --quiet --no-deps --target $(CMP)/site $(CMP)/wheels/rtrate-*.whl
-	cd $(CMP) && PYTHONPATH=site $(abspath $(BIN)/python) -c 'import sys, rtrate.estimators.kalman.core as m; sys.exit(None if m.__file__.endswith(".so") and "/site/" in m.__file__ else "not the wheel'"'"'s compiled module: " + m.__file__)'
+	cd $(CMP) && PYTHONPATH=site $(abspath $(BIN)/python) -c 'import rtrate.estimators.kalman.core as m; print(m.__file__)' \
+		| grep -E '/site/rtrate/.*\.so$$'
 	cd $(CMP) && PYTHONPATH=site $(abspath $(BIN)/python) -m rtrate.cli replay abs.log --estimator kalman --output wheel.log --csv wheel.csv --quiet
 	cmp $(CMP)/pure.log $(CMP)/wheel.log && cmp $(CMP)/pure.csv $(CMP)/wheel.csv
 

@@ -116,7 +116,7 @@ def test_the_demos_check_compares_every_brake_rate_frame_and_the_diag_pages_up_t
     assert differs and min(differs) > unsent  # (the DIAG pages that count the late frame)
     check = replay_check(config, recorder)
     assert (check.compared, check.mismatch, check.first_unsent) == (len(expected), None, unsent)
-    rate_id = 0x0CFF6090
+    rate_id = Pipeline(config).rate_frame_id
     after = next(i for i in range(unsent + 1, len(live)) if live[i].arbitration_id == rate_id)
     before = next(i for i in range(unsent) if live[i].arbitration_id != rate_id)
     for index in (after, before):

@@ -33,6 +33,17 @@ def split_at(frames: list[CanFrame], t_s: float) -> tuple[list[CanFrame], list[C
     return frames[:k], frames[k:]
 
 
+def bunched_after(frames: list[CanFrame], t_s: float) -> tuple[list[CanFrame], int]:
+    """``frames`` with the first PD frame stamped after ``t_s`` stamped instead 20 µs before
+    the next PD frame (a sender or driver catching up), and that frame's index among the
+    PD frames."""
+    pd = [i for i, f in enumerate(frames) if f.arbitration_id == PD_ID]
+    n, k = next((n, i) for n, i in enumerate(pd) if frames[i].timestamp_s > t_s)
+    k_next = pd[n + 1]
+    late = frames[k]._replace(timestamp_s=frames[k_next].timestamp_s - 20e-6)
+    return frames[:k] + frames[k + 1:k_next] + [late] + frames[k_next:], n
+
+
 def run(frames: list[CanFrame], config=CONFIG) -> tuple[Pipeline, list[CanFrame]]:  # type: ignore[no-untyped-def]
     pipeline = Pipeline(config)
     out: list[CanFrame] = []
@@ -358,15 +369,12 @@ def test_a_pd_frame_stamped_right_after_the_one_before_gives_no_rate_spike(kind:
     rate_output = {"estimator": replace(CONFIG.estimator, kind=kind, rate_output="dpb_dt")}
     config = replace(CONFIG, **rate_output)
     frames = stream(0.06, lambda t: 200.0 + 100.0 * t, lambda t: 1.0 + 50.0 * t)
-    pd = [i for i, f in enumerate(frames) if f.arbitration_id == PD_ID]
-    k = next(i for i in pd if frames[i].timestamp_s > T0 + 0.030)
-    k_next = next(i for i in pd if i > k)
-    late = frames[k]._replace(timestamp_s=frames[k_next].timestamp_s - 20e-6)
-    bunched = frames[:k] + frames[k + 1:k_next] + [late] + frames[k_next:]
+    bunched, n = bunched_after(frames, T0 + 0.030)
     _, out = run(bunched, config)
     rates = {round((t - T0) * 1e6): v["RATE_DpDt"] for t, v in rate_frames(out)
              if v["RATE_Status"] in (RateStatus.VALID, RateStatus.DEGRADED)}
-    t_late, t_next = (round((f.timestamp_s - T0) * 1e6) for f in (late, frames[k_next]))
+    late, following = [f for f in bunched if f.arbitration_id == PD_ID][n:n + 2]
+    t_late, t_next = (round((f.timestamp_s - T0) * 1e6) for f in (late, following))
     assert t_next - t_late == 20
     # from one PD sample to the next the rate moves by some 200-500 kPa/s here (dp_d/dt is
     # 50 kPa/s); the quotient over 20 µs would add some 2,500
@@ -400,13 +408,11 @@ def test_a_bunched_pd_stamp_in_a_simulated_drive_moves_the_published_rate_by_a_c
         return [v["RATE_DpDt"] for _, v in rate_frames(out)]
 
     even = rates(frames)
-    pd = [i for i, f in enumerate(frames) if f.arbitration_id == PD_ID]
     for at_s in (0.35, 0.6, 1.2):
-        k = next(i for i in pd if frames[i].timestamp_s > t0 + at_s)
-        k_next = next(i for i in pd if i > k)
-        late = frames[k]._replace(timestamp_s=frames[k_next].timestamp_s - 20e-6)
-        bunched = rates(frames[:k] + frames[k + 1:k_next] + [late] + frames[k_next:])
+        log, n = bunched_after(frames, t0 + at_s)
+        bunched = rates(log)
         assert len(bunched) == len(even)
-        n = pd.index(k)  # (one BRAKE_RATE frame per PD sample on this drive)
+        # (n: the bunched frame's index among the PD frames; one BRAKE_RATE frame per PD
+        # sample on this drive)
         moved = max(abs(b - e) for b, e in zip(bunched[n:n + 300], even[n:n + 300]))
         assert moved <= 5.0, (at_s, moved)
